@@ -1,0 +1,495 @@
+//! The native dataset format: one directory per scene.
+//!
+//! ```text
+//! <dataset>/<scene>/scene.toml       name, cell size, grid size, class set, provenance
+//! <dataset>/<scene>/semantics.npy    f32 [C, H, W], class fractions per cell
+//! <dataset>/<scene>/occupancy.npy    f32 [H, W], sums to 1      (when known)
+//! <dataset>/<scene>/dwell.npy        f32 [H, W], sums to 1      (when built from tracks)
+//! <dataset>/<scene>/stops.npy        f32 [H, W], sums to 1      (when known)
+//! <dataset>/<scene>/speed.npy        f32 [H, W], m/s            (when known)
+//! <dataset>/<scene>/reference.png    video frame resampled to the grid's extent (optional)
+//! ```
+//!
+//! Arrays are NumPy `.npy` (little-endian f32, C order) so users can open
+//! them with `numpy.load`. Every write goes to a staging directory first and
+//! is renamed into place only when complete: a failure leaves no half scene.
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter};
+use std::path::{Path, PathBuf};
+
+use npyz::WriterBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::grid::{Grid, Layers};
+use crate::semantics::ClassSet;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: invalid scene.toml: {message}")]
+    Meta { path: PathBuf, message: String },
+    #[error("{path}: {message}")]
+    Array { path: PathBuf, message: String },
+    #[error("{path}: cannot write image: {source}")]
+    Image {
+        path: PathBuf,
+        source: image::ImageError,
+    },
+    #[error("{path}: no scenes (no sub-directory with a scene.toml)")]
+    Empty { path: PathBuf },
+    #[error("{path}: not a dataset directory")]
+    NotADataset { path: PathBuf },
+    #[error("scene name \"{0}\" must be non-empty and use only letters, digits, '-', '_' and '.'")]
+    BadName(String),
+    #[error("scene \"{name}\": {message}")]
+    Inconsistent { name: String, message: String },
+    #[error("scene \"{0}\" given twice")]
+    Duplicate(String),
+}
+
+type Result<T> = std::result::Result<T, DatasetError>;
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
+    move |source| DatasetError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// Where a scene came from, for reports and reproducibility.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    /// e.g. "semapp2-maps", "sdd-annotations", "semapp-sim", "example".
+    pub source: String,
+    /// Input files, as given on the command line.
+    #[serde(default)]
+    pub files: Vec<String>,
+    /// Metres per pixel of the source map image.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub metres_per_pixel: Option<f64>,
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub notes: String,
+}
+
+/// The contents of `scene.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneMeta {
+    pub name: String,
+    pub cell_m: f64,
+    pub width: usize,
+    pub height: usize,
+    /// Tracks the ground truth was built from (absent for imported grids).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track_count: Option<usize>,
+    pub class_set: ClassSet,
+    pub provenance: Provenance,
+}
+
+/// One scene in memory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    pub meta: SceneMeta,
+    pub semantics: Layers,
+    pub occupancy: Option<Grid>,
+    pub dwell: Option<Grid>,
+    pub stops: Option<Grid>,
+    pub speed: Option<Grid>,
+    pub reference: Option<image::RgbImage>,
+}
+
+const GRIDS: [&str; 4] = ["occupancy", "dwell", "stops", "speed"];
+
+fn valid_name(name: &str) -> bool {
+    !name.is_empty()
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
+impl Scene {
+    /// The ground-truth grids by file stem, present or not.
+    pub fn grids(&self) -> [(&'static str, Option<&Grid>); 4] {
+        [
+            (GRIDS[0], self.occupancy.as_ref()),
+            (GRIDS[1], self.dwell.as_ref()),
+            (GRIDS[2], self.stops.as_ref()),
+            (GRIDS[3], self.speed.as_ref()),
+        ]
+    }
+
+    pub fn has_ground_truth(&self) -> bool {
+        self.occupancy.is_some()
+    }
+
+    /// Checks that every array matches the declared size and class set.
+    pub fn validate(&self) -> Result<()> {
+        let m = &self.meta;
+        let bad = |message: String| DatasetError::Inconsistent {
+            name: m.name.clone(),
+            message,
+        };
+        if !valid_name(&m.name) {
+            return Err(DatasetError::BadName(m.name.clone()));
+        }
+        if !(m.cell_m > 0.0 && m.cell_m.is_finite()) {
+            return Err(bad(format!("cell size {} m is not positive", m.cell_m)));
+        }
+        let s = &self.semantics;
+        if (s.channels(), s.width(), s.height()) != (m.class_set.len(), m.width, m.height) {
+            return Err(bad(format!(
+                "semantics are [{}, {}, {}] but the scene declares [{}, {}, {}]",
+                s.channels(),
+                s.height(),
+                s.width(),
+                m.class_set.len(),
+                m.height,
+                m.width
+            )));
+        }
+        for (name, g) in self.grids() {
+            if let Some(g) = g {
+                if (g.width(), g.height()) != (m.width, m.height) {
+                    return Err(bad(format!(
+                        "{name} is {}x{} but the scene is {}x{}",
+                        g.width(),
+                        g.height(),
+                        m.width,
+                        m.height
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the scene into `dir` (which must not exist yet).
+    fn write_into(&self, dir: &Path) -> Result<()> {
+        self.validate()?;
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let meta_path = dir.join("scene.toml");
+        let text = toml::to_string_pretty(&self.meta).map_err(|e| DatasetError::Meta {
+            path: meta_path.clone(),
+            message: e.to_string(),
+        })?;
+        std::fs::write(&meta_path, text).map_err(io(&meta_path))?;
+        let s = &self.semantics;
+        write_npy(
+            &dir.join("semantics.npy"),
+            &[s.channels() as u64, s.height() as u64, s.width() as u64],
+            s.data(),
+        )?;
+        for (name, g) in self.grids() {
+            if let Some(g) = g {
+                write_npy(
+                    &dir.join(format!("{name}.npy")),
+                    &[g.height() as u64, g.width() as u64],
+                    g.data(),
+                )?;
+            }
+        }
+        if let Some(img) = &self.reference {
+            let p = dir.join("reference.png");
+            img.save(&p)
+                .map_err(|source| DatasetError::Image { path: p, source })?;
+        }
+        Ok(())
+    }
+
+    /// Reads a scene directory.
+    pub fn read(dir: &Path) -> Result<Self> {
+        let meta_path = dir.join("scene.toml");
+        let text = std::fs::read_to_string(&meta_path).map_err(io(&meta_path))?;
+        let meta: SceneMeta = toml::from_str(&text).map_err(|e| DatasetError::Meta {
+            path: meta_path.clone(),
+            message: e.to_string(),
+        })?;
+        let sem_path = dir.join("semantics.npy");
+        let (shape, data) = read_npy(&sem_path)?;
+        let [c, h, w] = shape[..] else {
+            return Err(DatasetError::Array {
+                path: sem_path,
+                message: format!("expected shape [C, H, W], got {shape:?}"),
+            });
+        };
+        let semantics = Layers::from_vec(c, w, h, data).ok_or_else(|| DatasetError::Array {
+            path: sem_path.clone(),
+            message: "data length does not match its shape".into(),
+        })?;
+        let mut grids: [Option<Grid>; 4] = Default::default();
+        for (slot, name) in grids.iter_mut().zip(GRIDS) {
+            let p = dir.join(format!("{name}.npy"));
+            if !p.exists() {
+                continue;
+            }
+            let (shape, data) = read_npy(&p)?;
+            let [h, w] = shape[..] else {
+                return Err(DatasetError::Array {
+                    path: p,
+                    message: format!("expected shape [H, W], got {shape:?}"),
+                });
+            };
+            *slot = Some(
+                Grid::from_vec(w, h, data).ok_or_else(|| DatasetError::Array {
+                    path: p.clone(),
+                    message: "data length does not match its shape".into(),
+                })?,
+            );
+        }
+        let ref_path = dir.join("reference.png");
+        let reference = if ref_path.exists() {
+            Some(
+                image::open(&ref_path)
+                    .map_err(|source| DatasetError::Image {
+                        path: ref_path.clone(),
+                        source,
+                    })?
+                    .into_rgb8(),
+            )
+        } else {
+            None
+        };
+        let [occupancy, dwell, stops, speed] = grids;
+        let scene = Scene {
+            meta,
+            semantics,
+            occupancy,
+            dwell,
+            stops,
+            speed,
+            reference,
+        };
+        scene.validate()?;
+        Ok(scene)
+    }
+}
+
+fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> Result<()> {
+    let file = File::create(path).map_err(io(path))?;
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(BufWriter::new(file))
+        .begin_nd()
+        .map_err(io(path))?;
+    w.extend(data.iter().copied()).map_err(io(path))?;
+    w.finish().map_err(io(path))
+}
+
+/// Reads a little- or big-endian f32 (or f64) C-order `.npy` file.
+pub fn read_npy(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    let file = File::open(path).map_err(io(path))?;
+    let npy = npyz::NpyFile::new(BufReader::new(file)).map_err(io(path))?;
+    let bad = |message: String| DatasetError::Array {
+        path: path.to_owned(),
+        message,
+    };
+    if npy.order() != npyz::Order::C && npy.shape().len() > 1 {
+        return Err(bad(
+            "Fortran-order arrays are not supported; save with C order".into(),
+        ));
+    }
+    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
+    let dtype = npy.dtype();
+    let descr = npy.dtype().descr();
+    let data = match descr.trim_matches('\'') {
+        "<f4" | ">f4" => npy.into_vec::<f32>().map_err(io(path))?,
+        "<f8" | ">f8" => npy
+            .into_vec::<f64>()
+            .map_err(io(path))?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
+        other => {
+            return Err(bad(format!(
+                "dtype {other} ({dtype:?}) is not float32 or float64"
+            )))
+        }
+    };
+    Ok((shape, data))
+}
+
+/// Lists the scenes of a dataset directory (sub-directories with a
+/// `scene.toml`), sorted by name.
+pub fn list_scenes(dataset: &Path) -> Result<Vec<String>> {
+    if !dataset.is_dir() {
+        return Err(DatasetError::NotADataset {
+            path: dataset.to_owned(),
+        });
+    }
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(dataset).map_err(io(dataset))? {
+        let entry = entry.map_err(io(dataset))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if valid_name(&name) && entry.path().join("scene.toml").is_file() {
+            names.push(name);
+        }
+    }
+    if names.is_empty() {
+        return Err(DatasetError::Empty {
+            path: dataset.to_owned(),
+        });
+    }
+    names.sort();
+    Ok(names)
+}
+
+/// Writes scenes into a dataset directory all-or-nothing: scenes are staged
+/// in a hidden directory inside the dataset and moved into place by
+/// [`DatasetWriter::commit`]. Dropping the writer without committing
+/// removes the staging directory, so an error leaves the dataset as it was.
+pub struct DatasetWriter {
+    root: PathBuf,
+    staging: Option<tempfile::TempDir>,
+    names: Vec<String>,
+}
+
+impl DatasetWriter {
+    pub fn create(root: &Path) -> Result<Self> {
+        std::fs::create_dir_all(root).map_err(io(root))?;
+        let staging = tempfile::Builder::new()
+            .prefix(".staging-")
+            .tempdir_in(root)
+            .map_err(io(root))?;
+        Ok(Self {
+            root: root.to_owned(),
+            staging: Some(staging),
+            names: Vec::new(),
+        })
+    }
+
+    /// Stages one scene.
+    pub fn add(&mut self, scene: &Scene) -> Result<()> {
+        let name = &scene.meta.name;
+        if self.names.contains(name) {
+            return Err(DatasetError::Duplicate(name.clone()));
+        }
+        let staging = self.staging.as_ref().map(|s| s.path().to_owned());
+        let dir = staging.unwrap_or_default().join(name);
+        scene.write_into(&dir)?;
+        self.names.push(name.clone());
+        Ok(())
+    }
+
+    /// Moves every staged scene into the dataset, replacing scenes of the same name.
+    pub fn commit(mut self) -> Result<Vec<String>> {
+        let Some(staging) = self.staging.take() else {
+            return Ok(Vec::new());
+        };
+        for name in &self.names {
+            let target = self.root.join(name);
+            if target.exists() {
+                // Move the old scene aside first so the swap is two renames.
+                let old = staging.path().join(format!(".old-{name}"));
+                std::fs::rename(&target, &old).map_err(io(&target))?;
+            }
+            std::fs::rename(staging.path().join(name), &target).map_err(io(&target))?;
+        }
+        drop(staging);
+        Ok(std::mem::take(&mut self.names))
+    }
+}
+
+/// Writes one scene atomically (see [`DatasetWriter`]).
+pub fn write_scene(dataset: &Path, scene: &Scene) -> Result<()> {
+    let mut w = DatasetWriter::create(dataset)?;
+    w.add(scene)?;
+    w.commit().map(|_| ())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn tiny_scene(name: &str) -> Scene {
+        let set = ClassSet::ynet5();
+        let (w, h) = (4, 3);
+        let mut sem = Layers::zeros(set.len(), w, h);
+        sem.channel_mut(0).iter_mut().for_each(|v| *v = 1.0);
+        let occ = Grid::from_vec(w, h, (0..12).map(|i| i as f32 / 66.0).collect()).unwrap();
+        Scene {
+            meta: SceneMeta {
+                name: name.into(),
+                cell_m: 0.4,
+                width: w,
+                height: h,
+                track_count: Some(3),
+                class_set: set,
+                provenance: Provenance {
+                    source: "test".into(),
+                    ..Default::default()
+                },
+            },
+            semantics: sem,
+            occupancy: Some(occ.clone()),
+            dwell: None,
+            stops: None,
+            speed: Some(occ),
+            reference: Some(image::RgbImage::new(8, 6)),
+        }
+    }
+
+    #[test]
+    fn scene_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let scene = tiny_scene("a");
+        write_scene(dir.path(), &scene).unwrap();
+        let back = Scene::read(&dir.path().join("a")).unwrap();
+        assert_eq!(back, scene);
+        assert_eq!(list_scenes(dir.path()).unwrap(), ["a"]);
+        // Nothing but the scene is left behind.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn npy_header_is_numpy_compatible() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.npy");
+        write_npy(&p, &[2, 3], &[0., 1., 2., 3., 4., 5.]).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        assert_eq!(&bytes[..6], b"\x93NUMPY");
+        let header: String = String::from_utf8_lossy(&bytes[10..])
+            .chars()
+            .filter(|c| !c.is_whitespace())
+            .collect();
+        assert!(header.contains("'descr':'<f4'"), "{header}");
+        assert!(header.contains("'shape':(2,3"), "{header}");
+        assert!(header.contains("'fortran_order':False"), "{header}");
+        assert_eq!(
+            read_npy(&p).unwrap(),
+            (vec![2, 3], vec![0., 1., 2., 3., 4., 5.])
+        );
+    }
+
+    #[test]
+    fn failed_write_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = DatasetWriter::create(dir.path()).unwrap();
+        w.add(&tiny_scene("good")).unwrap();
+        let mut bad = tiny_scene("bad");
+        bad.occupancy = Some(Grid::zeros(2, 2));
+        let err = w.add(&bad).unwrap_err();
+        assert!(err.to_string().contains("occupancy is 2x2"), "{err}");
+        drop(w);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn commit_replaces_existing_scene() {
+        let dir = tempfile::tempdir().unwrap();
+        write_scene(dir.path(), &tiny_scene("a")).unwrap();
+        let mut s = tiny_scene("a");
+        s.meta.track_count = Some(99);
+        write_scene(dir.path(), &s).unwrap();
+        assert_eq!(
+            Scene::read(&dir.path().join("a")).unwrap().meta.track_count,
+            Some(99)
+        );
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+}

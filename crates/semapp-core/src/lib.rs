@@ -1,0 +1,12 @@
+//! semapp-core: priors of human motion (occupancy, stops, speed) from semantic maps.
+//!
+//! The modules follow the pipeline: [`semantics`] (class sets, map loading,
+//! rasterising) and [`tracks`] (trajectory formats) feed [`priors`]
+//! (ground-truth grids), stored as scenes by [`dataset`], cut into training
+//! samples by [`crops`] and scored by [`metrics`].
+
+pub mod dataset;
+pub mod grid;
+pub mod priors;
+pub mod semantics;
+pub mod tracks;

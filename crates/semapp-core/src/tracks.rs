@@ -1,0 +1,515 @@
+//! Trajectory formats: SDD `annotations.txt`, a plain CSV, and SDD's scale table.
+//!
+//! Positions are in metres in the map frame: origin at the top-left corner of
+//! the image, x to the right, y downwards (image convention), so a position
+//! divided by the cell size is a (col, row) cell coordinate.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TracksError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}: {message}")]
+    Syntax {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+    #[error("{path}: no entry for scene \"{scene}\" video \"{video}\"")]
+    NoScale {
+        path: PathBuf,
+        scene: String,
+        video: String,
+    },
+}
+
+type Result<T> = std::result::Result<T, TracksError>;
+
+/// One position of one agent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Seconds from the start of the recording.
+    pub t: f64,
+    /// Metres from the left edge of the map.
+    pub x: f64,
+    /// Metres from the top edge of the map.
+    pub y: f64,
+}
+
+/// The time-ordered samples of one agent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Track {
+    pub id: u64,
+    pub label: String,
+    pub samples: Vec<Sample>,
+}
+
+/// All tracks of one recording.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TrackSet {
+    pub tracks: Vec<Track>,
+}
+
+impl TrackSet {
+    pub fn len(&self) -> usize {
+        self.tracks.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tracks.is_empty()
+    }
+
+    pub fn sample_count(&self) -> usize {
+        self.tracks.iter().map(|t| t.samples.len()).sum()
+    }
+
+    /// Groups unordered `(id, label, sample)` rows into tracks sorted by id,
+    /// each track sorted by time.
+    fn from_rows(rows: HashMap<u64, Track>) -> Self {
+        let mut tracks: Vec<Track> = rows.into_values().collect();
+        tracks.sort_by_key(|t| t.id);
+        for t in &mut tracks {
+            t.samples.sort_by(|a, b| a.t.total_cmp(&b.t));
+        }
+        Self { tracks }
+    }
+}
+
+/// Which SDD annotation rows to keep and how to convert them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SddOptions {
+    /// Labels to keep (case-insensitive); empty keeps every agent type.
+    pub labels: Vec<String>,
+    /// Metres per image pixel of the video (`estimated_scales.yaml`).
+    pub metres_per_pixel: f64,
+    /// Frame rate of the annotations (SDD: 30 fps).
+    pub fps: f64,
+    /// Keep rows flagged `lost` (outside the view, box frozen); off by default.
+    pub keep_lost: bool,
+}
+
+impl SddOptions {
+    /// Pedestrians only, 30 fps, lost rows dropped.
+    pub fn pedestrians(metres_per_pixel: f64) -> Self {
+        Self {
+            labels: vec!["Pedestrian".into()],
+            metres_per_pixel,
+            fps: 30.0,
+            keep_lost: false,
+        }
+    }
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TracksError + '_ {
+    move |source| TracksError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// Reads an SDD `annotations.txt`: space-separated
+/// `track xmin ymin xmax ymax frame lost occluded generated "label"`, one row
+/// per track per frame. Streams the file line by line into one reused
+/// buffer; keeps the box centre of rows whose label is selected.
+pub fn read_sdd_annotations(path: &Path, opts: &SddOptions) -> Result<TrackSet> {
+    let file = File::open(path).map_err(io_err(path))?;
+    let mut reader = BufReader::with_capacity(1 << 16, file);
+    let wanted: Vec<Vec<u8>> = opts
+        .labels
+        .iter()
+        .map(|l| l.to_ascii_lowercase().into_bytes())
+        .collect();
+    let mut rows: HashMap<u64, Track> = HashMap::new();
+    let mut buf = Vec::with_capacity(128);
+    let mut line_no = 0usize;
+    loop {
+        buf.clear();
+        let n = reader.read_until(b'\n', &mut buf).map_err(io_err(path))?;
+        if n == 0 {
+            break;
+        }
+        line_no += 1;
+        let line = trim_ascii(&buf);
+        if line.is_empty() {
+            continue;
+        }
+        let row = parse_sdd_row(line).map_err(|message| TracksError::Syntax {
+            path: path.to_owned(),
+            line: line_no,
+            message,
+        })?;
+        if row.lost && !opts.keep_lost {
+            continue;
+        }
+        if !wanted.is_empty() && !wanted.iter().any(|w| row.label.eq_ignore_ascii_case(w)) {
+            continue;
+        }
+        let cx = 0.5 * (row.xmin + row.xmax) as f64;
+        let cy = 0.5 * (row.ymin + row.ymax) as f64;
+        let sample = Sample {
+            t: row.frame as f64 / opts.fps,
+            x: cx * opts.metres_per_pixel,
+            y: cy * opts.metres_per_pixel,
+        };
+        rows.entry(row.track)
+            .or_insert_with(|| Track {
+                id: row.track,
+                label: String::from_utf8_lossy(row.label).into_owned(),
+                samples: Vec::new(),
+            })
+            .samples
+            .push(sample);
+    }
+    Ok(TrackSet::from_rows(rows))
+}
+
+struct SddRow<'a> {
+    track: u64,
+    xmin: i64,
+    ymin: i64,
+    xmax: i64,
+    ymax: i64,
+    frame: u64,
+    lost: bool,
+    label: &'a [u8],
+}
+
+fn trim_ascii(b: &[u8]) -> &[u8] {
+    let start = b
+        .iter()
+        .position(|c| !c.is_ascii_whitespace())
+        .unwrap_or(b.len());
+    let end = b
+        .iter()
+        .rposition(|c| !c.is_ascii_whitespace())
+        .map_or(start, |e| e + 1);
+    &b[start..end]
+}
+
+fn parse_int(field: &[u8], what: &str) -> std::result::Result<i64, String> {
+    let (neg, digits) = match field.first() {
+        Some(b'-') => (true, &field[1..]),
+        _ => (false, field),
+    };
+    if digits.is_empty() || digits.len() > 18 {
+        return Err(format!(
+            "{what} \"{}\" is not an integer",
+            String::from_utf8_lossy(field)
+        ));
+    }
+    let mut v: i64 = 0;
+    for &c in digits {
+        if !c.is_ascii_digit() {
+            return Err(format!(
+                "{what} \"{}\" is not an integer",
+                String::from_utf8_lossy(field)
+            ));
+        }
+        v = v * 10 + (c - b'0') as i64;
+    }
+    Ok(if neg { -v } else { v })
+}
+
+fn parse_sdd_row(line: &[u8]) -> std::result::Result<SddRow<'_>, String> {
+    let mut it = line
+        .split(|c| *c == b' ' || *c == b'\t')
+        .filter(|f| !f.is_empty());
+    const NAMES: [&str; 9] = [
+        "track id",
+        "xmin",
+        "ymin",
+        "xmax",
+        "ymax",
+        "frame",
+        "lost",
+        "occluded",
+        "generated",
+    ];
+    let mut v = [0i64; 9];
+    for (k, name) in NAMES.iter().enumerate() {
+        let f = it.next().ok_or_else(|| {
+            format!("expected 10 fields (track xmin ymin xmax ymax frame lost occluded generated \"label\"), missing {name}")
+        })?;
+        v[k] = parse_int(f, name)?;
+    }
+    // The label is quoted and may in principle contain spaces: take the rest.
+    let rest_start = it.next().ok_or("missing label (10th field)")?;
+    let offset = rest_start.as_ptr() as usize - line.as_ptr() as usize;
+    let raw = trim_ascii(&line[offset..]);
+    let label = raw
+        .strip_prefix(b"\"")
+        .and_then(|r| r.strip_suffix(b"\""))
+        .unwrap_or(raw);
+    if v[0] < 0 || v[5] < 0 {
+        return Err("track id and frame must be non-negative".into());
+    }
+    for (k, name) in [(6, "lost"), (7, "occluded"), (8, "generated")] {
+        if v[k] != 0 && v[k] != 1 {
+            return Err(format!("{name} flag must be 0 or 1, got {}", v[k]));
+        }
+    }
+    Ok(SddRow {
+        track: v[0] as u64,
+        xmin: v[1],
+        ymin: v[2],
+        xmax: v[3],
+        ymax: v[4],
+        frame: v[5] as u64,
+        lost: v[6] == 1,
+        label,
+    })
+}
+
+/// Reads a plain trajectory CSV `track_id,t_s,x_m,y_m` (header optional;
+/// `#` comments and blank lines ignored). All tracks get the label "Pedestrian".
+pub fn read_track_csv(path: &Path) -> Result<TrackSet> {
+    let file = File::open(path).map_err(io_err(path))?;
+    let reader = BufReader::new(file);
+    let mut rows: HashMap<u64, Track> = HashMap::new();
+    for (i, line) in reader.lines().enumerate() {
+        let line = line.map_err(io_err(path))?;
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let syntax = |message: String| TracksError::Syntax {
+            path: path.to_owned(),
+            line: i + 1,
+            message,
+        };
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        if fields.len() != 4 {
+            return Err(syntax(format!(
+                "expected 4 fields track_id,t_s,x_m,y_m, got {}",
+                fields.len()
+            )));
+        }
+        if i == 0 && fields[0].parse::<u64>().is_err() {
+            continue; // header
+        }
+        let id: u64 = fields[0]
+            .parse()
+            .map_err(|_| syntax(format!("track_id \"{}\" is not an integer", fields[0])))?;
+        let num = |k: usize, name: &str| -> Result<f64> {
+            let v: f64 = fields[k]
+                .parse()
+                .map_err(|_| syntax(format!("{name} \"{}\" is not a number", fields[k])))?;
+            if v.is_finite() {
+                Ok(v)
+            } else {
+                Err(syntax(format!("{name} is not finite")))
+            }
+        };
+        let s = Sample {
+            t: num(1, "t_s")?,
+            x: num(2, "x_m")?,
+            y: num(3, "y_m")?,
+        };
+        rows.entry(id)
+            .or_insert_with(|| Track {
+                id,
+                label: "Pedestrian".into(),
+                samples: Vec::new(),
+            })
+            .samples
+            .push(s);
+    }
+    Ok(TrackSet::from_rows(rows))
+}
+
+/// Writes tracks as the plain CSV that [`read_track_csv`] reads.
+pub fn write_track_csv(tracks: &TrackSet, out: &mut impl std::io::Write) -> std::io::Result<()> {
+    writeln!(out, "track_id,t_s,x_m,y_m")?;
+    for t in &tracks.tracks {
+        for s in &t.samples {
+            writeln!(out, "{},{},{},{}", t.id, s.t, s.x, s.y)?;
+        }
+    }
+    Ok(())
+}
+
+/// SDD's `estimated_scales.yaml`: metres per pixel of each scene's videos.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SddScales {
+    path: PathBuf,
+    scales: HashMap<(String, String), f64>,
+}
+
+impl SddScales {
+    /// Reads the two-level `scene: videoN: scale: x` layout of the file. A
+    /// full YAML parser is not needed for this fixed shape; anything else is
+    /// reported with its line.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+        let mut scales = HashMap::new();
+        let mut scene: Option<String> = None;
+        let mut video: Option<String> = None;
+        for (i, raw) in text.lines().enumerate() {
+            let no_comment = raw.split('#').next().unwrap_or("");
+            if no_comment.trim().is_empty() {
+                continue;
+            }
+            let indent = no_comment.len() - no_comment.trim_start().len();
+            let syntax = |message: String| TracksError::Syntax {
+                path: path.to_owned(),
+                line: i + 1,
+                message,
+            };
+            let (key, value) = no_comment
+                .trim()
+                .split_once(':')
+                .ok_or_else(|| syntax("expected \"key:\" or \"key: value\"".into()))?;
+            let (key, value) = (key.trim(), value.trim());
+            match (indent, value.is_empty()) {
+                (0, true) => {
+                    scene = Some(key.to_owned());
+                    video = None;
+                }
+                (_, true) if scene.is_some() => video = Some(key.to_owned()),
+                (_, false) if key == "scale" => {
+                    let (Some(s), Some(v)) = (&scene, &video) else {
+                        return Err(syntax("scale outside a scene/video block".into()));
+                    };
+                    let x: f64 = value
+                        .parse()
+                        .map_err(|_| syntax(format!("scale \"{value}\" is not a number")))?;
+                    if !(x > 0.0 && x.is_finite()) {
+                        return Err(syntax(format!("scale {x} must be positive")));
+                    }
+                    scales.insert((s.clone(), v.clone()), x);
+                }
+                (_, false) => {} // certainty and other per-video fields
+                _ => return Err(syntax(format!("unexpected key \"{key}\""))),
+            }
+        }
+        Ok(Self {
+            path: path.to_owned(),
+            scales,
+        })
+    }
+
+    /// Metres per pixel of `scene`/`video` (e.g. "gates", "video2").
+    pub fn get(&self, scene: &str, video: &str) -> Result<f64> {
+        self.scales
+            .get(&(scene.to_owned(), video.to_owned()))
+            .copied()
+            .ok_or_else(|| TracksError::NoScale {
+                path: self.path.clone(),
+                scene: scene.into(),
+                video: video.into(),
+            })
+    }
+
+    pub fn len(&self) -> usize {
+        self.scales.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.scales.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    fn write_tmp(text: &str) -> tempfile::NamedTempFile {
+        let mut f = tempfile::NamedTempFile::new().unwrap();
+        f.write_all(text.as_bytes()).unwrap();
+        f
+    }
+
+    #[test]
+    fn sdd_rows_filter_labels_drop_lost_and_use_box_centres() {
+        let f = write_tmp(
+            "0 10 20 30 40 60 0 0 0 \"Pedestrian\"\n\
+             0 12 20 32 40 30 0 1 1 \"Pedestrian\"\n\
+             0 14 20 34 40 90 1 0 0 \"Pedestrian\"\n\
+             1 0 0 10 10 0 0 0 0 \"Biker\"\n",
+        );
+        let ts = read_sdd_annotations(f.path(), &SddOptions::pedestrians(0.5)).unwrap();
+        assert_eq!(ts.len(), 1);
+        let s = &ts.tracks[0].samples;
+        assert_eq!(s.len(), 2); // the lost row is gone
+                                // Sorted by time: frame 30 first, centre (22, 30) px -> (11, 15) m.
+        assert_eq!(
+            s[0],
+            Sample {
+                t: 1.0,
+                x: 11.0,
+                y: 15.0
+            }
+        );
+        assert_eq!(
+            s[1],
+            Sample {
+                t: 2.0,
+                x: 10.0,
+                y: 15.0
+            }
+        );
+        let all = SddOptions {
+            labels: vec![],
+            ..SddOptions::pedestrians(1.0)
+        };
+        assert_eq!(read_sdd_annotations(f.path(), &all).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn sdd_errors_name_file_and_line() {
+        let f = write_tmp("0 1 2 3 4 5 0 0 0 \"Pedestrian\"\n0 1 2 x 4 5 0 0 0 \"Pedestrian\"\n");
+        let err = read_sdd_annotations(f.path(), &SddOptions::pedestrians(1.0)).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains(":2: xmax \"x\" is not an integer"), "{msg}");
+        let f = write_tmp("0 1 2 3 4 5 0 0\n");
+        let msg = read_sdd_annotations(f.path(), &SddOptions::pedestrians(1.0))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains(":1: expected 10 fields"), "{msg}");
+    }
+
+    #[test]
+    fn csv_round_trip() {
+        let f = write_tmp("track_id,t_s,x_m,y_m\n2,0.5,1.0,2.0\n1,0,3,4\n2,0.0,1.5,2.5\n");
+        let ts = read_track_csv(f.path()).unwrap();
+        assert_eq!(ts.len(), 2);
+        assert_eq!(
+            ts.tracks[1].samples[0],
+            Sample {
+                t: 0.0,
+                x: 1.5,
+                y: 2.5
+            }
+        );
+        let mut out = Vec::new();
+        write_track_csv(&ts, &mut out).unwrap();
+        let g = write_tmp(std::str::from_utf8(&out).unwrap());
+        assert_eq!(read_track_csv(g.path()).unwrap(), ts);
+        let bad = write_tmp("1,0,nan-ish,4\n");
+        let msg = read_track_csv(bad.path()).unwrap_err().to_string();
+        assert!(msg.contains(":1: x_m"), "{msg}");
+    }
+
+    #[test]
+    fn scales_yaml_two_level_layout() {
+        let f = write_tmp(
+            "bookstore:\n   video0:\n      scale: 0.0384\n      certainty: 1.0\n\ngates:\n   video2:\n      scale: 0.0373\n",
+        );
+        let s = SddScales::read(f.path()).unwrap();
+        assert_eq!(s.get("gates", "video2").unwrap(), 0.0373);
+        assert!(s.get("gates", "video9").is_err());
+        let bad = write_tmp("gates:\n   video2:\n      scale: abc\n");
+        assert!(SddScales::read(bad.path())
+            .unwrap_err()
+            .to_string()
+            .contains(":3:"));
+    }
+}

@@ -1,0 +1,38 @@
+//! Shared helpers of the integration tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// The real SDD material in `../shared/data` beside the checkout (or
+/// `$SEMAPP_SHARED_DATA`); `None`, with a message saying why the test is
+/// skipped, when it is absent.
+pub fn shared_data(test: &str) -> Option<PathBuf> {
+    let dir = std::env::var_os("SEMAPP_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
+    if dir.join("sdd-semapp2").is_dir() {
+        Some(dir)
+    } else {
+        eprintln!(
+            "SKIPPED {test}: real data not found at {} (set SEMAPP_SHARED_DATA to its folder)",
+            dir.display()
+        );
+        None
+    }
+}
+
+/// Pearson correlation of two equally long slices.
+pub fn pearson(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let n = a.len() as f64;
+    let ma = a.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let mb = b.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (&x, &y) in a.iter().zip(b) {
+        let (dx, dy) = (x as f64 - ma, y as f64 - mb);
+        sab += dx * dy;
+        saa += dx * dx;
+        sbb += dy * dy;
+    }
+    sab / (saa * sbb).sqrt()
+}
