@@ -7,6 +7,7 @@
 
 pub mod dataset;
 pub mod grid;
+pub mod import;
 pub mod priors;
 pub mod semantics;
 pub mod tracks;

@@ -39,15 +39,23 @@ fn correlation(video: &str, map: &str, cell_m: f64, smoothing: BoxSmoothing) -> 
     common::pearson(ours.occupancy.data(), authors.data())
 }
 
+/// Our definition (distinct tracks entering each cell, segments traversed)
+/// differs from the authors' (per-pixel distinct tracks, then the maximum
+/// over each cell's pixels; no segments), so raw grids agree only roughly
+/// (r of about 0.77 and 0.84). The paper always smooths the ground truth
+/// (4x4 box, twice) before use; on the smoothed grids both definitions must
+/// agree with r >= 0.95.
 #[test]
 fn raw_occupancy_matches_authors_grid() {
     if common::shared_data("raw_occupancy_matches_authors_grid").is_none() {
         return;
     }
+    // Cell sizes of the authors' grids, from sdd-semapp2/scales.csv.
     for (video, map, cell) in [("video2", "gates2", 0.1359), ("video6", "gates6", 0.5101)] {
-        for sm in [BoxSmoothing::NONE, BoxSmoothing { size: 4, passes: 2 }] {
-            let r = correlation(video, map, cell, sm);
-            eprintln!("{map} smoothing {sm:?}: r = {r:.4}");
-        }
+        let raw = correlation(video, map, cell, BoxSmoothing::NONE);
+        let r = correlation(video, map, cell, BoxSmoothing { size: 4, passes: 2 });
+        eprintln!("{map}: Pearson r = {r:.4} smoothed, {raw:.4} raw");
+        assert!(r >= 0.95, "{map}: r = {r}");
+        assert!(raw > 0.5, "{map}: raw r = {raw}");
     }
 }

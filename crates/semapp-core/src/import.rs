@@ -1,0 +1,445 @@
+//! Importers from the layouts users download into native [`Scene`]s:
+//! the semapp2 authors' `maps/` folders, and raw SDD (OpenTraj layout) with
+//! Y-Net's 5-class masks.
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use crate::dataset::{Provenance, Scene, SceneMeta};
+use crate::grid::cells_that_fit;
+use crate::priors::{build_priors, AuthorsGrids, GridSpec, PriorOptions};
+use crate::semantics::{
+    load_colour_map, load_index_map, ClassSet, ColourTolerance, LabelMap, SemanticsError,
+    SHADED_AREA,
+};
+use crate::tracks::{read_sdd_annotations, SddOptions, SddScales, TracksError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ImportError {
+    #[error(transparent)]
+    Semantics(#[from] SemanticsError),
+    #[error(transparent)]
+    Tracks(#[from] TracksError),
+    #[error(transparent)]
+    Priors(#[from] crate::priors::PriorsError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}: {message}")]
+    Syntax {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+    #[error("{path}: no row for map \"{map}\"")]
+    NoScale { path: PathBuf, map: String },
+    #[error("{path}: cannot read image: {source}")]
+    Image {
+        path: PathBuf,
+        source: image::ImageError,
+    },
+    #[error("{path}: {message}")]
+    Layout { path: PathBuf, message: String },
+    #[error("{path}: the map is {mw}x{mh} pixels but scales.csv says {sw}x{sh}")]
+    SizeMismatch {
+        path: PathBuf,
+        mw: u32,
+        mh: u32,
+        sw: u32,
+        sh: u32,
+    },
+}
+
+type Result<T> = std::result::Result<T, ImportError>;
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ImportError + '_ {
+    move |source| ImportError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// Settings shared by the importers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImportOptions {
+    /// Target cell size in metres (the paper works at about 0.4 m).
+    pub cell_m: f64,
+    pub tolerance: ColourTolerance,
+    pub priors: PriorOptions,
+    /// Pixels per cell of the stored reference image (0: store none).
+    pub reference_px_per_cell: u32,
+}
+
+impl Default for ImportOptions {
+    fn default() -> Self {
+        Self {
+            cell_m: 0.4,
+            tolerance: ColourTolerance::default(),
+            priors: PriorOptions::default(),
+            reference_px_per_cell: 4,
+        }
+    }
+}
+
+/// One row of the semapp2 `scales.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapScale {
+    pub map: String,
+    pub map_width: u32,
+    pub map_height: u32,
+    pub map_m_per_px: f64,
+    /// Metres per cell of the authors' ground-truth grids (absent: no ground truth).
+    pub grid_m_per_cell: Option<f64>,
+}
+
+/// Reads `scales.csv` (header row naming the columns; `map`,
+/// `map_width`, `map_height`, `map_m_per_px`, `grid_m_per_cell` are used).
+pub fn read_map_scales(path: &Path) -> Result<Vec<MapScale>> {
+    let text = std::fs::read_to_string(path).map_err(io(path))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let syntax = |line: usize, message: String| ImportError::Syntax {
+        path: path.to_owned(),
+        line,
+        message,
+    };
+    let (_, header) = lines.next().ok_or_else(|| syntax(1, "empty file".into()))?;
+    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+    let col = |name: &str| {
+        cols.iter()
+            .position(|c| *c == name)
+            .ok_or_else(|| syntax(1, format!("header has no column \"{name}\"")))
+    };
+    let (cm, cw, ch, cmpp, cg) = (
+        col("map")?,
+        col("map_width")?,
+        col("map_height")?,
+        col("map_m_per_px")?,
+        col("grid_m_per_cell")?,
+    );
+    let mut out = Vec::new();
+    for (i, line) in lines {
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        if f.len() != cols.len() {
+            return Err(syntax(
+                i + 1,
+                format!("{} fields where the header has {}", f.len(), cols.len()),
+            ));
+        }
+        let num = |k: usize| -> Result<f64> {
+            f[k].parse::<f64>()
+                .ok()
+                .filter(|v| *v > 0.0 && v.is_finite())
+                .ok_or_else(|| {
+                    syntax(
+                        i + 1,
+                        format!("{} \"{}\" is not a positive number", cols[k], f[k]),
+                    )
+                })
+        };
+        out.push(MapScale {
+            map: f[cm].to_owned(),
+            map_width: num(cw)? as u32,
+            map_height: num(ch)? as u32,
+            map_m_per_px: num(cmpp)?,
+            grid_m_per_cell: if f[cg].is_empty() {
+                None
+            } else {
+                Some(num(cg)?)
+            },
+        });
+    }
+    Ok(out)
+}
+
+/// Names a labelmap-derived set after the built-in it equals, if any.
+fn class_set_for(labelmap: &LabelMap, folder: &str) -> ClassSet {
+    let set = ClassSet::from_labelmap(folder, labelmap, &[SHADED_AREA]);
+    for builtin in [ClassSet::sdd13(), ClassSet::sdd9()] {
+        if builtin.channels == set.channels {
+            return builtin;
+        }
+    }
+    set
+}
+
+/// Crops `img` (at `m_per_px`) to the grid's extent and resamples it to
+/// `px_per_cell` pixels per cell.
+fn grid_reference(
+    img: &image::RgbImage,
+    m_per_px: f64,
+    spec: &GridSpec,
+    px_per_cell: u32,
+) -> image::RgbImage {
+    let w = ((spec.width as f64 * spec.cell_m / m_per_px).round() as u32).min(img.width());
+    let h = ((spec.height as f64 * spec.cell_m / m_per_px).round() as u32).min(img.height());
+    let sub = image::imageops::crop_imm(img, 0, 0, w.max(1), h.max(1)).to_image();
+    image::imageops::resize(
+        &sub,
+        spec.width as u32 * px_per_cell,
+        spec.height as u32 * px_per_cell,
+        image::imageops::FilterType::Triangle,
+    )
+}
+
+fn read_reference(path: &Path) -> Result<image::RgbImage> {
+    Ok(image::open(path)
+        .map_err(|source| ImportError::Image {
+            path: path.to_owned(),
+            source,
+        })?
+        .into_rgb8())
+}
+
+/// Imports every map folder of a semapp2 class-set directory
+/// (`maps/12semantics` or `maps/semantics`): `<map>/<map>_colors.png`,
+/// optional `<map>_shades.png`, `reference.png` and
+/// `humandensity-<map>-{new,stop,vel}.csv`. Maps without the CSVs become
+/// prediction-only scenes. Maps are processed in parallel; `progress` is
+/// called once per finished map.
+pub fn import_semapp2(
+    maps_dir: &Path,
+    scales_csv: &Path,
+    opts: &ImportOptions,
+    progress: &(dyn Fn(&str) + Sync),
+) -> Result<Vec<Scene>> {
+    let labelmap_path = maps_dir.join("labelmap.txt");
+    let labelmap = LabelMap::read(&labelmap_path)?;
+    let folder = maps_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "semapp2".into());
+    let set = class_set_for(&labelmap, &folder);
+    let scales = read_map_scales(scales_csv)?;
+    let mut maps = Vec::new();
+    for entry in std::fs::read_dir(maps_dir).map_err(io(maps_dir))? {
+        let entry = entry.map_err(io(maps_dir))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if entry.path().join(format!("{name}_colors.png")).is_file() {
+            maps.push(name);
+        }
+    }
+    if maps.is_empty() {
+        return Err(ImportError::Layout {
+            path: maps_dir.to_owned(),
+            message: "no <map>/<map>_colors.png folders found".into(),
+        });
+    }
+    maps.sort();
+    maps.par_iter()
+        .map(|name| {
+            let scale =
+                scales
+                    .iter()
+                    .find(|s| &s.map == name)
+                    .ok_or_else(|| ImportError::NoScale {
+                        path: scales_csv.to_owned(),
+                        map: name.clone(),
+                    })?;
+            let scene = import_semapp2_map(maps_dir, name, scale, &set, opts, scales_csv)?;
+            progress(name);
+            Ok(scene)
+        })
+        .collect()
+}
+
+fn import_semapp2_map(
+    maps_dir: &Path,
+    name: &str,
+    scale: &MapScale,
+    set: &ClassSet,
+    opts: &ImportOptions,
+    scales_csv: &Path,
+) -> Result<Scene> {
+    let dir = maps_dir.join(name);
+    let colors = dir.join(format!("{name}_colors.png"));
+    let mut pm = load_colour_map(&colors, set, opts.tolerance)?;
+    if (pm.width, pm.height) != (scale.map_width, scale.map_height) {
+        return Err(ImportError::SizeMismatch {
+            path: colors,
+            mw: pm.width,
+            mh: pm.height,
+            sw: scale.map_width,
+            sh: scale.map_height,
+        });
+    }
+    let mut files = vec![colors.display().to_string()];
+    let shades = dir.join(format!("{name}_shades.png"));
+    if set.index_of(SHADED_AREA).is_some() && shades.is_file() {
+        pm.add_overlay(set, SHADED_AREA, &shades)?;
+        files.push(shades.display().to_string());
+    }
+    let semantics = pm.rasterize(set, scale.map_m_per_px, opts.cell_m)?;
+    let spec = GridSpec {
+        width: semantics.width(),
+        height: semantics.height(),
+        cell_m: opts.cell_m,
+    };
+    let (mut occupancy, mut stops, mut speed) = (None, None, None);
+    let occ_csv = dir.join(format!("humandensity-{name}-new.csv"));
+    if let (Some(grid_m), true) = (scale.grid_m_per_cell, occ_csv.is_file()) {
+        let grids = AuthorsGrids::read(&dir, name, grid_m)?;
+        let p = grids.to_priors(&spec, &opts.priors.smoothing);
+        occupancy = Some(p.occupancy);
+        stops = Some(p.stops);
+        speed = Some(p.speed);
+        files.push(occ_csv.display().to_string());
+    }
+    let ref_path = dir.join("reference.png");
+    let reference = if opts.reference_px_per_cell > 0 && ref_path.is_file() {
+        let img = read_reference(&ref_path)?;
+        Some(grid_reference(
+            &img,
+            scale.map_m_per_px,
+            &spec,
+            opts.reference_px_per_cell,
+        ))
+    } else {
+        None
+    };
+    let mut notes = format!("scales from {}", scales_csv.display());
+    if pm.snapped_off_legend > 0 {
+        notes.push_str(&format!(
+            "; {} off-legend pixels snapped leniently",
+            pm.snapped_off_legend
+        ));
+    }
+    Ok(Scene {
+        meta: SceneMeta {
+            name: name.to_owned(),
+            cell_m: opts.cell_m,
+            width: spec.width,
+            height: spec.height,
+            track_count: None,
+            class_set: set.clone(),
+            provenance: Provenance {
+                source: "semapp2-maps".into(),
+                files,
+                metres_per_pixel: Some(scale.map_m_per_px),
+                notes,
+            },
+        },
+        semantics,
+        occupancy,
+        dwell: None,
+        stops,
+        speed,
+        reference,
+    })
+}
+
+/// Imports raw SDD videos (OpenTraj layout: `<sdd>/<scene>/video<n>/annotations.txt`,
+/// `<sdd>/estimated_scales.yaml`) that have a Y-Net mask
+/// `<masks>/<scene>_<n>_mask.png`; ground truth is built from the
+/// trajectories of the agents whose label is in `labels`. Scenes are named
+/// `<scene>_<n>`.
+pub fn import_sdd(
+    sdd_dir: &Path,
+    masks_dir: &Path,
+    labels: &[String],
+    opts: &ImportOptions,
+    progress: &(dyn Fn(&str) + Sync),
+) -> Result<Vec<Scene>> {
+    let scales = SddScales::read(&sdd_dir.join("estimated_scales.yaml"))?;
+    let mut videos = Vec::new();
+    for scene in std::fs::read_dir(sdd_dir).map_err(io(sdd_dir))? {
+        let scene = scene.map_err(io(sdd_dir))?;
+        if !scene.path().is_dir() {
+            continue;
+        }
+        let scene_name = scene.file_name().to_string_lossy().into_owned();
+        for video in std::fs::read_dir(scene.path()).map_err(io(&scene.path()))? {
+            let video = video.map_err(io(&scene.path()))?;
+            let vname = video.file_name().to_string_lossy().into_owned();
+            let Some(n) = vname.strip_prefix("video") else {
+                continue;
+            };
+            if video.path().join("annotations.txt").is_file() {
+                videos.push((scene_name.clone(), vname.clone(), n.to_owned()));
+            }
+        }
+    }
+    if videos.is_empty() {
+        return Err(ImportError::Layout {
+            path: sdd_dir.to_owned(),
+            message: "no <scene>/video<n>/annotations.txt found".into(),
+        });
+    }
+    videos.sort();
+    let set = ClassSet::ynet5();
+    let results: Vec<Option<Scene>> = videos
+        .par_iter()
+        .map(|(scene, video, n)| -> Result<Option<Scene>> {
+            let mask = masks_dir.join(format!("{scene}_{n}_mask.png"));
+            if !mask.is_file() {
+                return Ok(None);
+            }
+            let name = format!("{scene}_{n}");
+            let mpp = scales.get(scene, video)?;
+            let vdir = sdd_dir.join(scene).join(video);
+            let ann = vdir.join("annotations.txt");
+            let tracks = read_sdd_annotations(
+                &ann,
+                &SddOptions {
+                    labels: labels.to_vec(),
+                    ..SddOptions::pedestrians(mpp)
+                },
+            )?;
+            let pm = load_index_map(&mask, &set)?;
+            let semantics = pm.rasterize(&set, mpp, opts.cell_m)?;
+            let spec = GridSpec {
+                width: cells_that_fit(pm.width as usize, mpp, opts.cell_m),
+                height: cells_that_fit(pm.height as usize, mpp, opts.cell_m),
+                cell_m: opts.cell_m,
+            };
+            let priors = build_priors(&tracks, &spec, &opts.priors);
+            let ref_path = vdir.join("reference.jpg");
+            let reference = if opts.reference_px_per_cell > 0 && ref_path.is_file() {
+                Some(grid_reference(
+                    &read_reference(&ref_path)?,
+                    mpp,
+                    &spec,
+                    opts.reference_px_per_cell,
+                ))
+            } else {
+                None
+            };
+            progress(&name);
+            Ok(Some(Scene {
+                meta: SceneMeta {
+                    name,
+                    cell_m: opts.cell_m,
+                    width: spec.width,
+                    height: spec.height,
+                    track_count: Some(priors.track_count),
+                    class_set: set.clone(),
+                    provenance: Provenance {
+                        source: "sdd-annotations".into(),
+                        files: vec![ann.display().to_string(), mask.display().to_string()],
+                        metres_per_pixel: Some(mpp),
+                        notes: format!("labels: {}", labels.join(", ")),
+                    },
+                },
+                semantics,
+                occupancy: Some(priors.occupancy),
+                dwell: Some(priors.dwell),
+                stops: Some(priors.stops),
+                speed: Some(priors.speed),
+                reference,
+            }))
+        })
+        .collect::<Result<_>>()?;
+    let scenes: Vec<Scene> = results.into_iter().flatten().collect();
+    if scenes.is_empty() {
+        return Err(ImportError::Layout {
+            path: masks_dir.to_owned(),
+            message: "no <scene>_<n>_mask.png matches an annotated video".into(),
+        });
+    }
+    Ok(scenes)
+}
