@@ -104,6 +104,50 @@ pub struct Scene {
 
 const GRIDS: [&str; 4] = ["occupancy", "dwell", "stops", "speed"];
 
+/// A ground-truth grid a model can learn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Target {
+    Occupancy,
+    Dwell,
+    Stops,
+    Speed,
+}
+
+impl Target {
+    pub const ALL: [Target; 4] = [
+        Target::Occupancy,
+        Target::Dwell,
+        Target::Stops,
+        Target::Speed,
+    ];
+
+    pub fn name(self) -> &'static str {
+        GRIDS[self as usize]
+    }
+
+    /// Occupancy, dwell and stops are distributions over the map; speed is not.
+    pub fn is_distribution(self) -> bool {
+        self != Target::Speed
+    }
+}
+
+impl std::fmt::Display for Target {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Target {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        Target::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("unknown target \"{s}\": use occupancy, dwell, stops or speed"))
+    }
+}
+
 fn valid_name(name: &str) -> bool {
     !name.is_empty()
         && !name.starts_with('.')
@@ -121,6 +165,11 @@ impl Scene {
             (GRIDS[2], self.stops.as_ref()),
             (GRIDS[3], self.speed.as_ref()),
         ]
+    }
+
+    /// The ground-truth grid of `target`, when known.
+    pub fn target(&self, target: Target) -> Option<&Grid> {
+        self.grids()[target as usize].1
     }
 
     pub fn has_ground_truth(&self) -> bool {
