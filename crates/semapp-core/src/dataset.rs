@@ -318,16 +318,29 @@ impl Scene {
     }
 }
 
-fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> Result<()> {
-    let file = File::create(path).map_err(io(path))?;
-    let mut w = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(shape)
-        .writer(BufWriter::new(file))
-        .begin_nd()
-        .map_err(io(path))?;
-    w.extend(data.iter().copied()).map_err(io(path))?;
-    w.finish().map_err(io(path))
+/// Writes a little-endian f32 C-order `.npy` atomically (temporary file in
+/// the same directory, renamed into place when complete).
+pub fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(path))?;
+    {
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(shape)
+            .writer(BufWriter::new(tmp.as_file()))
+            .begin_nd()
+            .map_err(io(path))?;
+        w.extend(data.iter().copied()).map_err(io(path))?;
+        w.finish().map_err(io(path))?;
+    }
+    tmp.persist(path).map_err(|e| DatasetError::Io {
+        path: path.to_owned(),
+        source: e.error,
+    })?;
+    Ok(())
 }
 
 /// Reads a little- or big-endian f32 (or f64) C-order `.npy` file.

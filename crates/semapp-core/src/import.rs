@@ -13,7 +13,9 @@ use crate::semantics::{
     load_colour_map, load_index_map, ClassSet, ColourTolerance, LabelMap, SemanticsError,
     SHADED_AREA,
 };
-use crate::tracks::{read_sdd_annotations, SddOptions, SddScales, TracksError};
+use crate::tracks::{
+    read_sdd_annotations, read_track_csv, SddOptions, SddScales, TrackSet, TracksError,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {
@@ -206,7 +208,7 @@ pub fn import_semapp2(
     maps_dir: &Path,
     scales_csv: &Path,
     opts: &ImportOptions,
-    progress: &(dyn Fn(&str) + Sync),
+    progress: &(dyn Fn(&str, usize) + Sync),
 ) -> Result<Vec<Scene>> {
     let labelmap_path = maps_dir.join("labelmap.txt");
     let labelmap = LabelMap::read(&labelmap_path)?;
@@ -242,7 +244,7 @@ pub fn import_semapp2(
                         map: name.clone(),
                     })?;
             let scene = import_semapp2_map(maps_dir, name, scale, &set, opts, scales_csv)?;
-            progress(name);
+            progress(name, maps.len());
             Ok(scene)
         })
         .collect()
@@ -343,7 +345,7 @@ pub fn import_sdd(
     masks_dir: &Path,
     labels: &[String],
     opts: &ImportOptions,
-    progress: &(dyn Fn(&str) + Sync),
+    progress: &(dyn Fn(&str, usize) + Sync),
 ) -> Result<Vec<Scene>> {
     let scales = SddScales::read(&sdd_dir.join("estimated_scales.yaml"))?;
     let mut videos = Vec::new();
@@ -409,7 +411,7 @@ pub fn import_sdd(
             } else {
                 None
             };
-            progress(&name);
+            progress(&name, videos.len());
             Ok(Some(Scene {
                 meta: SceneMeta {
                     name,
@@ -442,4 +444,125 @@ pub fn import_sdd(
         });
     }
     Ok(scenes)
+}
+
+/// Where the trajectories of a bare map come from.
+#[derive(Debug, Clone)]
+pub enum TrackSource {
+    /// `track_id,t_s,x_m,y_m`, metres in the map frame.
+    Csv(PathBuf),
+    /// An SDD `annotations.txt` whose pixels are `metres_per_pixel` metres
+    /// (the video's scale, which may differ from the map image's).
+    Sdd {
+        path: PathBuf,
+        metres_per_pixel: f64,
+        labels: Vec<String>,
+    },
+}
+
+impl TrackSource {
+    pub fn read(&self) -> Result<TrackSet> {
+        Ok(match self {
+            TrackSource::Csv(p) => read_track_csv(p)?,
+            TrackSource::Sdd {
+                path,
+                metres_per_pixel,
+                labels,
+            } => read_sdd_annotations(
+                path,
+                &SddOptions {
+                    labels: labels.clone(),
+                    ..SddOptions::pedestrians(*metres_per_pixel)
+                },
+            )?,
+        })
+    }
+
+    fn path(&self) -> &Path {
+        match self {
+            TrackSource::Csv(p) => p,
+            TrackSource::Sdd { path, .. } => path,
+        }
+    }
+}
+
+/// A single map given file by file (any colour or index PNG with its class set).
+#[derive(Debug, Clone)]
+pub struct MapSource {
+    pub name: String,
+    pub map: PathBuf,
+    pub class_set: ClassSet,
+    pub metres_per_pixel: f64,
+    /// Overlay PNG for the "shaded area" channel, if the class set has one.
+    pub shades: Option<PathBuf>,
+    pub tracks: Option<TrackSource>,
+    pub reference: Option<PathBuf>,
+}
+
+/// Imports one bare map; ground truth is built when tracks are given.
+pub fn import_map(src: &MapSource, opts: &ImportOptions) -> Result<Scene> {
+    let set = &src.class_set;
+    let mut pm = match set.encoding {
+        crate::semantics::MapEncoding::Colour => load_colour_map(&src.map, set, opts.tolerance)?,
+        crate::semantics::MapEncoding::Index { .. } => load_index_map(&src.map, set)?,
+    };
+    let mut files = vec![src.map.display().to_string()];
+    if let Some(shades) = &src.shades {
+        pm.add_overlay(set, SHADED_AREA, shades)?;
+        files.push(shades.display().to_string());
+    }
+    let semantics = pm.rasterize(set, src.metres_per_pixel, opts.cell_m)?;
+    let spec = GridSpec {
+        width: semantics.width(),
+        height: semantics.height(),
+        cell_m: opts.cell_m,
+    };
+    let priors = match &src.tracks {
+        Some(t) => {
+            files.push(t.path().display().to_string());
+            Some(build_priors(&t.read()?, &spec, &opts.priors))
+        }
+        None => None,
+    };
+    let reference = match (&src.reference, opts.reference_px_per_cell) {
+        (Some(p), px) if px > 0 => Some(grid_reference(
+            &read_reference(p)?,
+            src.metres_per_pixel,
+            &spec,
+            px,
+        )),
+        _ => None,
+    };
+    let track_count = priors.as_ref().map(|p| p.track_count);
+    let (occupancy, dwell, stops, speed) = match priors {
+        Some(p) => (
+            Some(p.occupancy),
+            Some(p.dwell),
+            Some(p.stops),
+            Some(p.speed),
+        ),
+        None => (None, None, None, None),
+    };
+    Ok(Scene {
+        meta: SceneMeta {
+            name: src.name.clone(),
+            cell_m: opts.cell_m,
+            width: spec.width,
+            height: spec.height,
+            track_count,
+            class_set: set.clone(),
+            provenance: Provenance {
+                source: "map".into(),
+                files,
+                metres_per_pixel: Some(src.metres_per_pixel),
+                notes: String::new(),
+            },
+        },
+        semantics,
+        occupancy,
+        dwell,
+        stops,
+        speed,
+        reference,
+    })
 }

@@ -7,8 +7,11 @@
 
 pub mod crops;
 pub mod dataset;
+pub mod eval;
+pub mod export;
 pub mod grid;
 pub mod import;
+pub mod metrics;
 pub mod priors;
 pub mod semantics;
 pub mod tracks;

@@ -478,13 +478,24 @@ pub fn read_density_csv(path: &Path) -> Result<Grid> {
     })
 }
 
+/// Grid cells per second of one unit of the authors' `-vel.csv` values.
+///
+/// Their notebook (the version whose grid sizes match the published CSVs)
+/// smooths the per-frame displacement in grid cells, divides it by a
+/// hard-coded `dt = 1.2` and saves it times 255; SDD rows are 30 fps apart.
+/// So one unit is 30 × 1.2 / 255 cells per second. With it the median speed
+/// of gates2, coupa3 and hyang3 comes out at 1.36, 1.15 and 1.44 m/s, while
+/// the raw gates/video2 annotations give 1.37 m/s for moving pedestrians;
+/// reading the values as "cells per 0.5 s" would give an impossible 19 m/s.
+pub const AUTHORS_SPEED_UNIT: f64 = 30.0 * 1.2 / 255.0;
+
 /// The authors' three grids of one map, at their own cell size.
 #[derive(Debug, Clone)]
 pub struct AuthorsGrids {
     pub occupancy: Grid,
     pub stops: Grid,
-    /// The authors' speed unit: grid cells per 0.5 s.
-    pub speed_cells_per_half_s: Grid,
+    /// The authors' speed values, in [`AUTHORS_SPEED_UNIT`] × grid cells per second.
+    pub speed: Grid,
     pub cell_m: f64,
 }
 
@@ -512,7 +523,7 @@ impl AuthorsGrids {
         Ok(Self {
             occupancy,
             stops,
-            speed_cells_per_half_s: speed,
+            speed,
             cell_m,
         })
     }
@@ -530,13 +541,8 @@ impl AuthorsGrids {
         let mut stops = resample(&self.stops);
         smoothing.stops.apply(&mut stops);
         stops.normalize_sum();
-        let to_mps = (self.cell_m / 0.5) as f32;
-        let mps: Vec<f32> = self
-            .speed_cells_per_half_s
-            .data()
-            .iter()
-            .map(|&v| v * to_mps)
-            .collect();
+        let to_mps = (AUTHORS_SPEED_UNIT * self.cell_m) as f32;
+        let mps: Vec<f32> = self.speed.data().iter().map(|&v| v * to_mps).collect();
         let present: Vec<f32> = mps.iter().map(|&v| (v > 0.0) as u8 as f32).collect();
         let speed = weighted_mean(
             resample_area_to(&mps, sw, sh, ratio, spec.width, spec.height),

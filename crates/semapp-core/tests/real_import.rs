@@ -15,7 +15,7 @@ fn semapp2_13_class_maps_import_with_ground_truth() {
         &root.join("maps/12semantics"),
         &root.join("scales.csv"),
         &ImportOptions::default(),
-        &|_| {},
+        &|_, _| {},
     )
     .unwrap();
     assert_eq!(scenes.len(), 16);
@@ -41,6 +41,26 @@ fn semapp2_13_class_maps_import_with_ground_truth() {
             assert!((occ.sum() - 1.0).abs() < 1e-4);
         }
     }
+    // Imported speeds are physical: walking pace, as built from raw tracks.
+    let gates2 = scenes
+        .iter()
+        .find(|s| s.meta.name == "stanford_gates2")
+        .unwrap();
+    let mut v: Vec<f32> = gates2
+        .speed
+        .as_ref()
+        .unwrap()
+        .data()
+        .iter()
+        .copied()
+        .filter(|&v| v > 0.0)
+        .collect();
+    v.sort_by(f32::total_cmp);
+    let median = v[v.len() / 2];
+    assert!(
+        (0.9..1.8).contains(&median),
+        "gates2 median speed {median} m/s"
+    );
     // coupa3: 1956 px at 0.02584 m/px = 50.5 m -> 126 cells of 0.4 m.
     let coupa3 = scenes
         .iter()
@@ -62,7 +82,7 @@ fn semapp2_9_class_maps_import() {
         &root.join("maps/semantics"),
         &root.join("scales.csv"),
         &ImportOptions::default(),
-        &|_| {},
+        &|_, _| {},
     );
     let msg = strict.unwrap_err().to_string();
     assert!(msg.contains("_colors.png: pixel (x="), "{msg}");
@@ -72,7 +92,7 @@ fn semapp2_9_class_maps_import() {
         &root.join("maps/semantics"),
         &root.join("scales.csv"),
         &opts,
-        &|_| {},
+        &|_, _| {},
     )
     .unwrap();
     assert_eq!(scenes.len(), 16);
@@ -100,7 +120,7 @@ fn raw_sdd_with_ynet_masks_imports() {
         &data.join("sdd-ynet-masks"),
         &["Pedestrian".to_string()],
         &ImportOptions::default(),
-        &|_| {},
+        &|_, _| {},
     )
     .unwrap();
     assert_eq!(scenes.len(), 19);
