@@ -67,7 +67,7 @@ pub fn run(args: InspectArgs) -> Result<()> {
     let mut rows = Vec::new();
     if !args.json {
         println!(
-            "{:<22} {:>9} {:>13} {:>6} {:>6}  {:<18} largest classes",
+            "{:<22} {:>9} {:>13} {:>6} {:>6}  {:<21} largest classes",
             "scene", "cells", "metres", "cell", "tracks", "ground truth"
         );
     }
@@ -116,7 +116,7 @@ pub fn run(args: InspectArgs) -> Result<()> {
                 .map(|(k, f)| format!("{k} {:.0}%", 100.0 * f))
                 .collect();
             println!(
-                "{:<22} {:>9} {:>13} {:>6} {:>6}  {:<18} {}",
+                "{:<22} {:>9} {:>13} {:>6} {:>6}  {:<21} {}",
                 m.name,
                 format!("{}x{}", m.width, m.height),
                 format!(

@@ -14,7 +14,7 @@ use semapp_core::dataset::{list_scenes, DatasetWriter, Scene, Target};
 use semapp_core::import::{
     import_map, import_sdd, import_semapp2, ImportOptions, MapSource, TrackSource,
 };
-use semapp_core::priors::{PriorOptions, PriorSmoothing};
+use semapp_core::priors::{BoxSmoothing, PriorOptions, PriorSmoothing};
 use semapp_core::semantics::{ClassSet, ColourTolerance};
 
 #[derive(Parser)]
@@ -138,9 +138,18 @@ struct CommonImport {
     /// Snap pixels beyond the tolerance to the nearest class instead of failing.
     #[arg(long)]
     lenient: bool,
-    /// Store the ground truth unsmoothed (default: the paper's 4x4 box twice, 8x8 twice for stops).
+    /// Store the ground truth unsmoothed (same as --box-passes 0).
     #[arg(long)]
     no_smoothing: bool,
+    /// Box filter side (cells) smoothing occupancy, dwell and speed (the paper: 4).
+    #[arg(long, default_value_t = 4)]
+    r#box: usize,
+    /// Box filter side (cells) smoothing stops (the paper: 8).
+    #[arg(long, default_value_t = 8)]
+    stops_box: usize,
+    /// How many times each box filter is applied (the paper: 2).
+    #[arg(long, default_value_t = 2)]
+    box_passes: usize,
     /// Samples further apart than this (s) are not joined into a path segment.
     #[arg(long, default_value_t = 1.0)]
     max_gap_s: f64,
@@ -185,7 +194,15 @@ impl CommonImport {
                 smoothing: if self.no_smoothing {
                     PriorSmoothing::NONE
                 } else {
-                    PriorSmoothing::default()
+                    let b = |size| BoxSmoothing {
+                        size,
+                        passes: self.box_passes,
+                    };
+                    PriorSmoothing {
+                        occupancy: b(self.r#box),
+                        stops: b(self.stops_box),
+                        speed: b(self.r#box),
+                    }
                 },
                 ..PriorOptions::default()
             },

@@ -1,0 +1,195 @@
+//! End-to-end runs of the `semapp` binary on the built-in example and on bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn semapp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_semapp"))
+        .args(args)
+        .output()
+        .expect("run semapp")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn example_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples/tiny")
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+#[test]
+fn example_runs_end_to_end() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("ex");
+    let o = semapp(&["example", "--out", s(&out)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("40 tracks"), "{t}");
+    assert!(t.contains("spatial EMD"), "{t}");
+    let scene = out.join("dataset/tiny-courtyard");
+    for f in [
+        "scene.toml",
+        "semantics.npy",
+        "occupancy.npy",
+        "stops.npy",
+        "speed.npy",
+    ] {
+        assert!(scene.join(f).is_file(), "{f} missing");
+    }
+    assert!(out.join("render/tiny-courtyard_semantics.png").is_file());
+    assert!(out.join("crops/tiny-courtyard_inputs.npy").is_file());
+
+    // inspect: table and JSON agree with the scene.
+    let o = semapp(&["inspect", s(&out.join("dataset")), "--json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v[0]["name"], "tiny-courtyard");
+    assert_eq!(v[0]["width"], 100);
+    assert_eq!(v[0]["height"], 75);
+    assert_eq!(v[0]["track_count"], 40);
+    let fractions = v[0]["class_fractions"].as_object().unwrap();
+    let exclusive: f64 = fractions
+        .iter()
+        .filter(|(k, _)| k.as_str() != "shaded area")
+        .map(|(_, v)| v.as_f64().unwrap())
+        .sum();
+    assert!((exclusive - 1.0).abs() < 1e-4, "{exclusive}");
+
+    // score: a prediction equal to the ground truth scores 0 everywhere.
+    let o = semapp(&[
+        "score",
+        s(&out.join("dataset")),
+        "--scene",
+        "tiny-courtyard",
+        "--prediction",
+        s(&scene.join("occupancy.npy")),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["kl"].as_f64().unwrap().abs() < 1e-9);
+    assert!(v["spatial_emd_m"].as_f64().unwrap().abs() < 1e-9);
+}
+
+#[test]
+fn import_map_with_tracks_then_crops() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = tmp.path().join("ds");
+    let ex = example_dir();
+    let o = semapp(&[
+        "import",
+        "map",
+        "--map",
+        s(&ex.join("tiny_colors.png")),
+        "--classes",
+        s(&ex.join("labelmap.txt")),
+        "--shades",
+        s(&ex.join("tiny_shades.png")),
+        "--metres-per-pixel",
+        "0.1",
+        "--tracks",
+        s(&ex.join("tracks.csv")),
+        "--name",
+        "courtyard",
+        "--out",
+        s(&ds),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = semapp(&[
+        "crops",
+        s(&ds),
+        "--size",
+        "32",
+        "--per-scene",
+        "10",
+        "--symmetries",
+        "all",
+        "--out",
+        s(&tmp.path().join("crops")),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("80 crops in all"), "{}", text(&o));
+}
+
+#[test]
+fn bad_input_fails_clearly_and_leaves_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ex = example_dir();
+    // A track CSV with a bad number on line 3.
+    let bad = tmp.path().join("bad.csv");
+    std::fs::write(&bad, "track_id,t_s,x_m,y_m\n1,0,1,1\n1,0.2,abc,1\n").unwrap();
+    let ds = tmp.path().join("ds");
+    let o = semapp(&[
+        "import",
+        "map",
+        "--map",
+        s(&ex.join("tiny_colors.png")),
+        "--metres-per-pixel",
+        "0.1",
+        "--tracks",
+        s(&bad),
+        "--name",
+        "x",
+        "--out",
+        s(&ds),
+    ]);
+    assert!(!o.status.success());
+    let t = text(&o);
+    assert!(t.contains("bad.csv:3: x_m \"abc\" is not a number"), "{t}");
+    // The dataset directory holds no scene and no staging leftovers.
+    let left: Vec<_> = std::fs::read_dir(&ds)
+        .map(|d| d.map(|e| e.unwrap().file_name()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "{left:?}");
+
+    // A map pixel that is no legend colour names the file and pixel.
+    let img = image::RgbImage::from_pixel(20, 10, image::Rgb([0, 0, 255]));
+    let png = tmp.path().join("blue.png");
+    img.save(&png).unwrap();
+    let o = semapp(&[
+        "import",
+        "map",
+        "--map",
+        s(&png),
+        "--metres-per-pixel",
+        "0.1",
+        "--name",
+        "x",
+        "--out",
+        s(&ds),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("blue.png: pixel (x=0, y=0) has colour (0,0,255)"),
+        "{}",
+        text(&o)
+    );
+
+    // Unknown class set and unknown target are explained.
+    let o = semapp(&[
+        "import",
+        "map",
+        "--map",
+        s(&png),
+        "--classes",
+        "sdd7",
+        "--metres-per-pixel",
+        "0.1",
+        "--name",
+        "x",
+        "--out",
+        s(&ds),
+    ]);
+    assert!(text(&o).contains("use sdd13, sdd9, ynet5"), "{}", text(&o));
+    let o = semapp(&["crops", s(&ds), "--target", "speedy"]);
+    assert!(text(&o).contains("unknown target"), "{}", text(&o));
+}
