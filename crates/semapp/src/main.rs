@@ -37,7 +37,7 @@ struct Cli {
 enum Command {
     /// Import maps and trajectories into a dataset directory.
     #[command(subcommand)]
-    Import(ImportCommand),
+    Import(Box<ImportCommand>),
     /// Print a table of a dataset's scenes; optionally render them as PNGs.
     Inspect(inspect::InspectArgs),
     /// Sample training crops from a dataset (and optionally save them as .npy).
@@ -256,6 +256,18 @@ pub(crate) fn progress_bar(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
+/// Runs an importer with a progress bar advanced once per finished scene.
+fn with_import_bar<T>(run: impl FnOnce(&(dyn Fn(&str, usize) + Sync)) -> T) -> T {
+    let bar = progress_bar(0, "importing");
+    let result = run(&|name, total| {
+        bar.set_length(total as u64);
+        bar.set_message(name.to_owned());
+        bar.inc(1);
+    });
+    bar.finish_and_clear();
+    result
+}
+
 /// Stages scenes and commits them all at once, so that an error leaves no partial dataset.
 pub(crate) fn write_dataset(out: &Path, scenes: &[Scene]) -> Result<()> {
     let mut w = DatasetWriter::create(out)
@@ -277,14 +289,11 @@ fn run_import(cmd: ImportCommand) -> Result<()> {
             common,
         } => {
             let opts = common.options()?;
-            let bar = progress_bar(0, "importing");
-            let scenes = import_semapp2(&maps_dir, &scales, &opts, &|name, total| {
-                bar.set_length(total as u64);
-                bar.set_message(name.to_owned());
-                bar.inc(1);
-            })
-            .with_context(|| format!("importing semapp2 maps from {}", maps_dir.display()))?;
-            bar.finish_and_clear();
+            let scenes =
+                with_import_bar(|progress| import_semapp2(&maps_dir, &scales, &opts, progress))
+                    .with_context(|| {
+                        format!("importing semapp2 maps from {}", maps_dir.display())
+                    })?;
             (scenes, common.out)
         }
         ImportCommand::Sdd {
@@ -294,14 +303,10 @@ fn run_import(cmd: ImportCommand) -> Result<()> {
             common,
         } => {
             let opts = common.options()?;
-            let bar = progress_bar(0, "importing");
-            let scenes = import_sdd(&sdd_dir, &masks, &labels(&l), &opts, &|name, total| {
-                bar.set_length(total as u64);
-                bar.set_message(name.to_owned());
-                bar.inc(1);
+            let scenes = with_import_bar(|progress| {
+                import_sdd(&sdd_dir, &masks, &labels(&l), &opts, progress)
             })
             .with_context(|| format!("importing SDD from {}", sdd_dir.display()))?;
-            bar.finish_and_clear();
             (scenes, common.out)
         }
         ImportCommand::Map {
@@ -395,7 +400,7 @@ fn run_crops(args: CropsArgs) -> Result<()> {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Import(cmd) => run_import(cmd),
+        Command::Import(cmd) => run_import(*cmd),
         Command::Inspect(args) => inspect::run(args),
         Command::Crops(args) => run_crops(args),
         Command::Score(args) => inspect::run_score(args),
