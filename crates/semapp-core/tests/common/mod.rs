@@ -13,7 +13,11 @@ pub fn shared_data(test: &str) -> Option<PathBuf> {
     if dir.join("sdd-semapp2").is_dir() {
         Some(dir)
     } else {
-        eprintln!(
+        // Written to the stderr handle directly: libtest captures eprintln!,
+        // and a skip must be visible even when the test passes.
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
             "SKIPPED {test}: real data not found at {} (set SEMAPP_SHARED_DATA to its folder)",
             dir.display()
         );
