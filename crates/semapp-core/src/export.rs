@@ -178,6 +178,81 @@ pub fn render_scene(
     Ok(written)
 }
 
+/// Training and validation loss per epoch as a line plot (log scale, train
+/// in orange, validation in blue) with a light grid at each decade.
+pub fn render_loss_curve(
+    history: &[crate::train::EpochRecord],
+    width: u32,
+    height: u32,
+) -> RgbImage {
+    let mut img = RgbImage::from_pixel(width, height, Rgb([255, 255, 255]));
+    let (l, r, t, b) = (40u32, 10u32, 10u32, 30u32);
+    let (pw, ph) = (width - l - r, height - t - b);
+    let values: Vec<f64> = history
+        .iter()
+        .flat_map(|h| [h.train_loss, h.val_loss])
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .collect();
+    // Axes.
+    for x in l..l + pw {
+        img.put_pixel(x, t + ph, Rgb([0, 0, 0]));
+    }
+    for y in t..=t + ph {
+        img.put_pixel(l, y, Rgb([0, 0, 0]));
+    }
+    if values.is_empty() {
+        return img;
+    }
+    let lo = values
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min)
+        .log10()
+        .floor();
+    let hi = values
+        .iter()
+        .copied()
+        .fold(0.0, f64::max)
+        .log10()
+        .ceil()
+        .max(lo + 1.0);
+    let to_y = |v: f64| t + ph - (((v.log10() - lo) / (hi - lo)) * ph as f64).round() as u32;
+    let n = history.len().max(2) - 1;
+    let to_x = |i: usize| l + ((i as f64 / n as f64) * (pw - 1) as f64).round() as u32;
+    let mut decade = lo;
+    while decade <= hi {
+        let y = to_y(10f64.powf(decade)).min(t + ph);
+        for x in (l + 1..l + pw).step_by(3) {
+            img.put_pixel(x, y, Rgb([200, 200, 200]));
+        }
+        decade += 1.0;
+    }
+    let mut line = |vals: &[f64], colour: [u8; 3]| {
+        for i in 1..vals.len() {
+            let (x0, x1) = (to_x(i - 1) as f64, to_x(i) as f64);
+            let (y0, y1) = (to_y(vals[i - 1]) as f64, to_y(vals[i]) as f64);
+            let steps = ((x1 - x0).abs().max((y1 - y0).abs()) as usize).max(1);
+            for s in 0..=steps {
+                let f = s as f64 / steps as f64;
+                let (x, y) = ((x0 + f * (x1 - x0)) as u32, (y0 + f * (y1 - y0)) as u32);
+                for (dx, dy) in [(0, 0), (1, 0), (0, 1)] {
+                    if x + dx < width && y + dy < height {
+                        img.put_pixel(x + dx, y + dy, Rgb(colour));
+                    }
+                }
+            }
+        }
+        if vals.len() == 1 {
+            img.put_pixel(to_x(0), to_y(vals[0]), Rgb(colour));
+        }
+    };
+    let train: Vec<f64> = history.iter().map(|h| h.train_loss.max(1e-30)).collect();
+    let val: Vec<f64> = history.iter().map(|h| h.val_loss.max(1e-30)).collect();
+    line(&train, [230, 120, 20]);
+    line(&val, [30, 90, 200]);
+    img
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

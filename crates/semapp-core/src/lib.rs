@@ -12,6 +12,8 @@ pub mod export;
 pub mod grid;
 pub mod import;
 pub mod metrics;
+pub mod models;
 pub mod priors;
 pub mod semantics;
 pub mod tracks;
+pub mod train;

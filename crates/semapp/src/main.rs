@@ -2,6 +2,7 @@
 
 mod example;
 mod inspect;
+mod learn;
 
 use std::path::{Path, PathBuf};
 
@@ -44,6 +45,10 @@ enum Command {
     Crops(CropsArgs),
     /// Score a predicted grid against ground truth (KL, reverse KL, EMD).
     Score(inspect::ScoreArgs),
+    /// Train semapp2, mae-semapp2 or semapp on a dataset.
+    Train(learn::TrainArgs),
+    /// Predict whole-map priors with a trained model (and score them if the scene has ground truth).
+    Predict(learn::PredictArgs),
     /// Run the whole data path on the built-in example scene.
     Example(example::ExampleArgs),
 }
@@ -404,6 +409,8 @@ fn main() -> Result<()> {
         Command::Inspect(args) => inspect::run(args),
         Command::Crops(args) => run_crops(args),
         Command::Score(args) => inspect::run_score(args),
+        Command::Train(args) => learn::train(args),
+        Command::Predict(args) => learn::predict(args),
         Command::Example(args) => example::run(args),
     }
 }

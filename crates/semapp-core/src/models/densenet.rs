@@ -1,0 +1,284 @@
+//! semapp's baseline: a fully convolutional DenseNet ("Tiramisu", Jegou et
+//! al. 2017), in the "CNN-31" size the semapp2 authors re-implemented from
+//! Rudenko et al. 2021, and the Tiramisu FC-DenseNet56/67/103 sizes.
+//!
+//! Down path: first conv, then per level a dense block (each layer's output
+//! concatenated to its input) and a transition down (1x1 conv, 2x2 max-pool);
+//! a bottleneck block; up path: per level a transposed-conv transition up of
+//! the previous block's new feature maps, concatenated with the skip, and a
+//! dense block. Head: 1x1 conv to two channels per target and a softmax over
+//! each pair, whose "occupied" channel is the prediction.
+
+use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
+use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, PaddingConfig2d};
+use burn::prelude::*;
+use burn::tensor::activation::{relu, softmax};
+use serde::{Deserialize, Serialize};
+
+use super::ModelsError;
+
+/// Architecture of an FC-DenseNet.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DenseNetConfig {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    /// Side of the first convolution's kernel (CNN-31: 1, Tiramisu: 3).
+    pub first_kernel: usize,
+    pub first_filters: usize,
+    /// Layers of each down-path dense block (the up path mirrors them).
+    pub down_layers: Vec<usize>,
+    pub bottleneck_layers: usize,
+    pub growth: usize,
+    pub dropout: f64,
+    /// Layer order: `true` BN-ReLU-conv (Tiramisu), `false` BN-conv-ReLU (the authors' CNN-31).
+    pub pre_activation: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DenseNetPreset {
+    Cnn31,
+    FcDenseNet56,
+    FcDenseNet67,
+    FcDenseNet103,
+}
+
+impl DenseNetPreset {
+    pub const ALL: [DenseNetPreset; 4] = [
+        DenseNetPreset::Cnn31,
+        DenseNetPreset::FcDenseNet56,
+        DenseNetPreset::FcDenseNet67,
+        DenseNetPreset::FcDenseNet103,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DenseNetPreset::Cnn31 => "cnn31",
+            DenseNetPreset::FcDenseNet56 => "fcdensenet56",
+            DenseNetPreset::FcDenseNet67 => "fcdensenet67",
+            DenseNetPreset::FcDenseNet103 => "fcdensenet103",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == s)
+    }
+}
+
+impl DenseNetConfig {
+    pub fn preset(p: DenseNetPreset, in_channels: usize, out_channels: usize) -> Self {
+        let tiramisu = |layers: Vec<usize>, bottleneck, growth| Self {
+            in_channels,
+            out_channels,
+            first_kernel: 3,
+            first_filters: 48,
+            down_layers: layers,
+            bottleneck_layers: bottleneck,
+            growth,
+            dropout: 0.2,
+            pre_activation: true,
+        };
+        match p {
+            // 1 + 5 + 1 + 5 + 1 + 5 + 1 + 5 + 1 + 5 + 1 = 31 layers.
+            DenseNetPreset::Cnn31 => Self {
+                in_channels,
+                out_channels,
+                first_kernel: 1,
+                first_filters: 8,
+                down_layers: vec![5, 5],
+                bottleneck_layers: 5,
+                growth: 12,
+                dropout: 0.349,
+                pre_activation: false,
+            },
+            DenseNetPreset::FcDenseNet56 => tiramisu(vec![4; 5], 4, 12),
+            DenseNetPreset::FcDenseNet67 => tiramisu(vec![5; 5], 5, 16),
+            DenseNetPreset::FcDenseNet103 => tiramisu(vec![4, 5, 7, 10, 12], 15, 16),
+        }
+    }
+
+    /// Crops must be divisible by this (one halving per level).
+    pub fn divisor(&self) -> usize {
+        1 << self.down_layers.len()
+    }
+
+    pub fn init(&self, device: &Device) -> Result<DenseNet, ModelsError> {
+        if self.in_channels == 0 || self.out_channels == 0 || self.growth == 0 {
+            return Err(ModelsError::Config(
+                "a DenseNet needs input and output channels and a positive growth".into(),
+            ));
+        }
+        let pad = self.first_kernel / 2;
+        let first = Conv2dConfig::new(
+            [self.in_channels, self.first_filters],
+            [self.first_kernel, self.first_kernel],
+        )
+        .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+        .init(device);
+        let mut channels = self.first_filters;
+        let mut down = Vec::new();
+        let mut down_td = Vec::new();
+        let mut skips = Vec::new();
+        for &n in &self.down_layers {
+            down.push(DenseBlock::new(channels, n, self, device));
+            channels += n * self.growth;
+            skips.push(channels);
+            down_td.push(TransitionDown::new(channels, self, device));
+        }
+        let bottleneck = DenseBlock::new(channels, self.bottleneck_layers, self, device);
+        let mut prev_new = self.bottleneck_layers * self.growth;
+        let mut up_tu = Vec::new();
+        let mut up = Vec::new();
+        for (&n, &skip) in self.down_layers.iter().rev().zip(skips.iter().rev()) {
+            up_tu.push(
+                ConvTranspose2dConfig::new([prev_new, prev_new], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding([1, 1])
+                    .with_padding_out([1, 1])
+                    .init(device),
+            );
+            let c = prev_new + skip;
+            up.push(DenseBlock::new(c, n, self, device));
+            channels = c + n * self.growth;
+            prev_new = n * self.growth;
+        }
+        let head = Conv2dConfig::new([channels, 2 * self.out_channels], [1, 1]).init(device);
+        Ok(DenseNet {
+            first,
+            down,
+            down_td,
+            bottleneck,
+            up_tu,
+            up,
+            head,
+            out_channels: self.out_channels,
+        })
+    }
+}
+
+#[derive(Module, Debug)]
+struct DenseLayer {
+    bn: BatchNorm,
+    conv: Conv2d,
+    dropout: Dropout,
+    pre_activation: bool,
+}
+
+impl DenseLayer {
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let x = self.bn.forward(x);
+        let x = if self.pre_activation {
+            self.conv.forward(relu(x))
+        } else {
+            relu(self.conv.forward(x))
+        };
+        self.dropout.forward(x)
+    }
+}
+
+#[derive(Module, Debug)]
+struct DenseBlock {
+    layers: Vec<DenseLayer>,
+}
+
+impl DenseBlock {
+    fn new(in_c: usize, n: usize, cfg: &DenseNetConfig, device: &Device) -> Self {
+        let layers = (0..n)
+            .map(|i| DenseLayer {
+                bn: BatchNormConfig::new(in_c + i * cfg.growth).init(device),
+                conv: Conv2dConfig::new([in_c + i * cfg.growth, cfg.growth], [3, 3])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .init(device),
+                dropout: DropoutConfig::new(cfg.dropout).init(),
+                pre_activation: cfg.pre_activation,
+            })
+            .collect();
+        Self { layers }
+    }
+
+    /// (input and all new feature maps, the new feature maps only).
+    fn forward(&self, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+        let mut all = x;
+        let mut new = Vec::with_capacity(self.layers.len());
+        for layer in &self.layers {
+            let y = layer.forward(all.clone());
+            new.push(y.clone());
+            all = Tensor::cat(vec![all, y], 1);
+        }
+        (all, Tensor::cat(new, 1))
+    }
+}
+
+#[derive(Module, Debug)]
+struct TransitionDown {
+    bn: BatchNorm,
+    conv: Conv2d,
+    dropout: Dropout,
+    pool: MaxPool2d,
+    pre_activation: bool,
+}
+
+impl TransitionDown {
+    fn new(c: usize, cfg: &DenseNetConfig, device: &Device) -> Self {
+        Self {
+            bn: BatchNormConfig::new(c).init(device),
+            conv: Conv2dConfig::new([c, c], [1, 1]).init(device),
+            dropout: DropoutConfig::new(cfg.dropout).init(),
+            pool: MaxPool2dConfig::new([2, 2]).init(),
+            pre_activation: cfg.pre_activation,
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let x = if self.pre_activation {
+            self.conv.forward(relu(self.bn.forward(x)))
+        } else {
+            self.conv.forward(x)
+        };
+        self.pool.forward(self.dropout.forward(x))
+    }
+}
+
+/// The FC-DenseNet.
+#[derive(Module, Debug)]
+pub struct DenseNet {
+    first: Conv2d,
+    down: Vec<DenseBlock>,
+    down_td: Vec<TransitionDown>,
+    bottleneck: DenseBlock,
+    up_tu: Vec<ConvTranspose2d>,
+    up: Vec<DenseBlock>,
+    head: Conv2d,
+    out_channels: usize,
+}
+
+impl DenseNet {
+    /// Two logits per target, `[B, 2*out, H, W]` (channel `2t` = "occupied").
+    pub fn logits(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut x = self.first.forward(x);
+        let mut skips = Vec::with_capacity(self.down.len());
+        for (block, td) in self.down.iter().zip(&self.down_td) {
+            let (all, _) = block.forward(x);
+            skips.push(all.clone());
+            x = td.forward(all);
+        }
+        let (mut all, mut new) = self.bottleneck.forward(x);
+        for (tu, block) in self.up_tu.iter().zip(&self.up) {
+            let skip = skips.pop().unwrap_or_else(|| new.clone());
+            let up = tu.forward(new);
+            (all, new) = block.forward(Tensor::cat(vec![up, skip], 1));
+        }
+        self.head.forward(all)
+    }
+
+    /// Per-pixel probability of "occupied" for each target, `[B, out, H, W]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let logits = self.logits(x);
+        let [b, _, h, w] = logits.dims();
+        let pairs = logits.reshape([b, self.out_channels, 2, h, w]);
+        softmax(pairs, 2)
+            .narrow(2, 0, 1)
+            .reshape([b, self.out_channels, h, w])
+    }
+}

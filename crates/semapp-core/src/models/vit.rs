@@ -1,0 +1,457 @@
+//! semapp2 and MAE-semapp2: a ViT encoder-decoder in the style of MAE
+//! (He et al. 2021), mapping a semantic crop to prior grids.
+//!
+//! Patch embedding (conv, kernel = stride = patch), fixed 2-D sin-cos
+//! positional embeddings, a class token, pre-norm Transformer blocks, a
+//! narrower decoder with its own positional embeddings, a linear head to
+//! `patch * patch * out_channels` values per patch, unpatchify, sigmoid.
+//! With a mask ratio above 0 (MAE-semapp2), training hides a random subset
+//! of patches from the encoder (argsort-of-noise shuffling) and the decoder
+//! fills them with a learned mask token.
+
+use burn::module::Param;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::{gelu, sigmoid};
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
+use burn::tensor::{Distribution, Int};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::ModelsError;
+
+/// Architecture of a ViT autoencoder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VitConfig {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    /// Crop side in cells (must be divisible by `patch`).
+    pub img_size: usize,
+    pub patch: usize,
+    pub embed_dim: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub decoder_dim: usize,
+    pub decoder_depth: usize,
+    pub decoder_heads: usize,
+    pub mlp_ratio: f64,
+}
+
+/// Named sizes. `Large8` is the authors' code (decoder depth 8), `Large1` the
+/// paper's text (decoder depth 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VitPreset {
+    Tiny,
+    Small,
+    Base,
+    Large8,
+    Large1,
+    Huge,
+}
+
+impl VitPreset {
+    pub const ALL: [VitPreset; 6] = [
+        VitPreset::Tiny,
+        VitPreset::Small,
+        VitPreset::Base,
+        VitPreset::Large8,
+        VitPreset::Large1,
+        VitPreset::Huge,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            VitPreset::Tiny => "tiny",
+            VitPreset::Small => "small",
+            VitPreset::Base => "base",
+            VitPreset::Large8 => "large",
+            VitPreset::Large1 => "large-paper",
+            VitPreset::Huge => "huge",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == s)
+    }
+
+    /// (width, depth, heads, decoder width, decoder depth, decoder heads, mlp ratio)
+    fn dims(self) -> (usize, usize, usize, usize, usize, usize, f64) {
+        match self {
+            VitPreset::Tiny => (192, 6, 3, 128, 2, 4, 4.0),
+            VitPreset::Small => (384, 12, 6, 512, 8, 16, 4.0),
+            VitPreset::Base => (768, 12, 12, 512, 8, 16, 4.0),
+            VitPreset::Large8 => (1024, 24, 16, 512, 8, 16, 4.0),
+            VitPreset::Large1 => (1024, 24, 16, 512, 1, 16, 4.0),
+            VitPreset::Huge => (1280, 32, 16, 512, 8, 16, 4.0),
+        }
+    }
+}
+
+impl VitConfig {
+    pub fn preset(
+        preset: VitPreset,
+        in_channels: usize,
+        out_channels: usize,
+        img_size: usize,
+        patch: usize,
+    ) -> Self {
+        let (embed_dim, depth, heads, decoder_dim, decoder_depth, decoder_heads, mlp_ratio) =
+            preset.dims();
+        Self {
+            in_channels,
+            out_channels,
+            img_size,
+            patch,
+            embed_dim,
+            depth,
+            heads,
+            decoder_dim,
+            decoder_depth,
+            decoder_heads,
+            mlp_ratio,
+        }
+    }
+
+    pub fn grid(&self) -> usize {
+        self.img_size / self.patch
+    }
+
+    pub fn num_patches(&self) -> usize {
+        self.grid() * self.grid()
+    }
+
+    pub fn validate(&self) -> Result<(), ModelsError> {
+        let bad = |m: String| Err(ModelsError::Config(m));
+        if self.patch == 0 || self.img_size == 0 || !self.img_size.is_multiple_of(self.patch) {
+            return bad(format!(
+                "crop size {} must be a positive multiple of the patch size {}",
+                self.img_size, self.patch
+            ));
+        }
+        if !self.embed_dim.is_multiple_of(self.heads)
+            || !self.decoder_dim.is_multiple_of(self.decoder_heads)
+        {
+            return bad(format!(
+                "widths ({}, {}) must be divisible by their head counts ({}, {})",
+                self.embed_dim, self.decoder_dim, self.heads, self.decoder_heads
+            ));
+        }
+        if !self.embed_dim.is_multiple_of(4) || !self.decoder_dim.is_multiple_of(4) {
+            return bad("2-D sin-cos embeddings need widths divisible by 4".into());
+        }
+        if self.in_channels == 0 || self.out_channels == 0 {
+            return bad("a model needs at least one input and one output channel".into());
+        }
+        Ok(())
+    }
+
+    pub fn init(&self, device: &Device) -> Result<Vit, ModelsError> {
+        self.validate()?;
+        let d = self.embed_dim;
+        let blocks = (0..self.depth)
+            .map(|_| Block::new(d, self.heads, self.mlp_ratio, device))
+            .collect();
+        let decoder_blocks = (0..self.decoder_depth)
+            .map(|_| Block::new(self.decoder_dim, self.decoder_heads, self.mlp_ratio, device))
+            .collect();
+        let grid = self.grid();
+        let pos = sincos_2d(d, grid, true);
+        let dec_pos = sincos_2d(self.decoder_dim, grid, true);
+        let n = self.num_patches() + 1;
+        let token = |dim: usize| {
+            Param::from_tensor(Tensor::<3>::random(
+                [1, 1, dim],
+                Distribution::Normal(0.0, 0.02),
+                device,
+            ))
+        };
+        Ok(Vit {
+            patch_embed: Conv2dConfig::new([self.in_channels, d], [self.patch, self.patch])
+                .with_stride([self.patch, self.patch])
+                .init(device),
+            cls_token: token(d),
+            pos_embed: Tensor::from_data(TensorData::new(pos, [1, n, d]), device),
+            blocks,
+            norm: LayerNormConfig::new(d).with_epsilon(1e-6).init(device),
+            decoder_embed: LinearConfig::new(d, self.decoder_dim).init(device),
+            mask_token: token(self.decoder_dim),
+            decoder_pos_embed: Tensor::from_data(
+                TensorData::new(dec_pos, [1, n, self.decoder_dim]),
+                device,
+            ),
+            decoder_blocks,
+            decoder_norm: LayerNormConfig::new(self.decoder_dim)
+                .with_epsilon(1e-6)
+                .init(device),
+            decoder_pred: LinearConfig::new(
+                self.decoder_dim,
+                self.patch * self.patch * self.out_channels,
+            )
+            .init(device),
+            patch: self.patch,
+            grid,
+            out_channels: self.out_channels,
+        })
+    }
+}
+
+/// 1-D sin-cos embedding of positions `pos` into `dim` values, as MAE's
+/// `get_1d_sincos_pos_embed_from_grid`: `omega_i = 1 / 10000^(2i/dim)`,
+/// first half `sin(pos * omega)`, second half `cos(pos * omega)`.
+fn sincos_1d(dim: usize, pos: f64) -> Vec<f64> {
+    let half = dim / 2;
+    let omega = |i: usize| 1.0 / 10000f64.powf(i as f64 / half as f64);
+    let mut v: Vec<f64> = (0..half).map(|i| (pos * omega(i)).sin()).collect();
+    v.extend((0..half).map(|i| (pos * omega(i)).cos()));
+    v
+}
+
+/// MAE's fixed 2-D sin-cos positional embedding for a `grid x grid` patch
+/// grid: half the channels encode the column (MAE's `grid[0]`, from
+/// `meshgrid(grid_w, grid_h)`), half the row; with `cls`, a zero row for
+/// the class token comes first. Row-major `[grid*grid (+1), dim]`.
+pub fn sincos_2d(dim: usize, grid: usize, cls: bool) -> Vec<f32> {
+    let mut out = Vec::with_capacity((grid * grid + cls as usize) * dim);
+    if cls {
+        out.extend(std::iter::repeat_n(0.0, dim));
+    }
+    for row in 0..grid {
+        for col in 0..grid {
+            out.extend(sincos_1d(dim / 2, col as f64).iter().map(|&v| v as f32));
+            out.extend(sincos_1d(dim / 2, row as f64).iter().map(|&v| v as f32));
+        }
+    }
+    out
+}
+
+/// Multi-head self-attention with a fused qkv projection (with bias).
+#[derive(Module, Debug)]
+pub struct SelfAttention {
+    qkv: Linear,
+    proj: Linear,
+    heads: usize,
+}
+
+impl SelfAttention {
+    fn new(dim: usize, heads: usize, device: &Device) -> Self {
+        Self {
+            qkv: LinearConfig::new(dim, 3 * dim).init(device),
+            proj: LinearConfig::new(dim, dim).init(device),
+            heads,
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, n, d] = x.dims();
+        let hd = d / self.heads;
+        // [B, N, 3, H, hd] -> [3, B, H, N, hd]
+        let qkv = self
+            .qkv
+            .forward(x)
+            .reshape([b, n, 3, self.heads, hd])
+            .permute([2, 0, 3, 1, 4]);
+        let q = qkv.clone().narrow(0, 0, 1).reshape([b, self.heads, n, hd]);
+        let k = qkv.clone().narrow(0, 1, 1).reshape([b, self.heads, n, hd]);
+        let v = qkv.narrow(0, 2, 1).reshape([b, self.heads, n, hd]);
+        let out = attention(q, k, v, None, None, AttentionModuleOptions::default());
+        self.proj.forward(out.swap_dims(1, 2).reshape([b, n, d]))
+    }
+}
+
+/// Pre-norm Transformer block: `x + attn(norm(x))`, then `x + mlp(norm(x))`.
+#[derive(Module, Debug)]
+pub struct Block {
+    norm1: LayerNorm,
+    attn: SelfAttention,
+    norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Block {
+    fn new(dim: usize, heads: usize, mlp_ratio: f64, device: &Device) -> Self {
+        let hidden = (dim as f64 * mlp_ratio).round() as usize;
+        Self {
+            norm1: LayerNormConfig::new(dim).with_epsilon(1e-6).init(device),
+            attn: SelfAttention::new(dim, heads, device),
+            norm2: LayerNormConfig::new(dim).with_epsilon(1e-6).init(device),
+            fc1: LinearConfig::new(dim, hidden).init(device),
+            fc2: LinearConfig::new(hidden, dim).init(device),
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let x = x.clone() + self.attn.forward(self.norm1.forward(x));
+        let h = self
+            .fc2
+            .forward(gelu(self.fc1.forward(self.norm2.forward(x.clone()))));
+        x + h
+    }
+}
+
+/// The semapp2 / MAE-semapp2 network.
+#[derive(Module, Debug)]
+pub struct Vit {
+    patch_embed: Conv2d,
+    cls_token: Param<Tensor<3>>,
+    /// Fixed (not trained): a plain tensor is a constant of the module.
+    pos_embed: Tensor<3>,
+    blocks: Vec<Block>,
+    norm: LayerNorm,
+    decoder_embed: Linear,
+    mask_token: Param<Tensor<3>>,
+    decoder_pos_embed: Tensor<3>,
+    decoder_blocks: Vec<Block>,
+    decoder_norm: LayerNorm,
+    decoder_pred: Linear,
+    patch: usize,
+    grid: usize,
+    out_channels: usize,
+}
+
+/// Which patches the encoder sees, for one batch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PatchMask {
+    /// Per sample, the kept patch indices in shuffled order (length `keep`).
+    pub keep: Vec<Vec<usize>>,
+    /// Per sample, position of each patch in the shuffled order (MAE's `ids_restore`).
+    pub restore: Vec<Vec<usize>>,
+}
+
+impl PatchMask {
+    /// MAE's random masking: shuffle each sample's patches by sorting
+    /// uniform noise and keep the first `round(L * (1 - ratio))`.
+    pub fn random(batch: usize, patches: usize, ratio: f64, rng: &mut ChaCha8Rng) -> Self {
+        let keep_len = ((patches as f64) * (1.0 - ratio))
+            .round()
+            .clamp(1.0, patches as f64) as usize;
+        let mut keep = Vec::with_capacity(batch);
+        let mut restore = Vec::with_capacity(batch);
+        for _ in 0..batch {
+            let noise: Vec<f64> = (0..patches).map(|_| rng.random::<f64>()).collect();
+            let mut shuffle: Vec<usize> = (0..patches).collect();
+            shuffle.sort_by(|&a, &b| noise[a].total_cmp(&noise[b]));
+            let mut r = vec![0usize; patches];
+            for (pos, &p) in shuffle.iter().enumerate() {
+                r[p] = pos;
+            }
+            keep.push(shuffle[..keep_len].to_vec());
+            restore.push(r);
+        }
+        Self { keep, restore }
+    }
+
+    pub fn keep_len(&self) -> usize {
+        self.keep.first().map_or(0, Vec::len)
+    }
+}
+
+fn index_tensor(rows: &[Vec<usize>], dim: usize, device: &Device) -> Tensor<3, Int> {
+    let b = rows.len();
+    let n = rows.first().map_or(0, Vec::len);
+    let data: Vec<i64> = rows
+        .iter()
+        .flat_map(|r| r.iter().flat_map(|&i| std::iter::repeat_n(i as i64, dim)))
+        .collect();
+    Tensor::from_data(TensorData::new(data, [b, n, dim]), device)
+}
+
+impl Vit {
+    /// `[B, C, H, W] -> [B, L, p*p*C]`, patches row-major, each patch `(p, p, C)`
+    /// flattened as MAE's `patchify` (`nchpwq -> nhwpqc`).
+    pub fn patchify(&self, x: Tensor<4>) -> Tensor<3> {
+        patchify(x, self.patch)
+    }
+
+    pub fn unpatchify(&self, x: Tensor<3>) -> Tensor<4> {
+        unpatchify(x, self.patch, self.grid, self.out_channels)
+    }
+
+    fn encode(&self, x: Tensor<4>, mask: Option<&PatchMask>) -> Tensor<3> {
+        let device = x.device();
+        let x = self.patch_embed.forward(x); // [B, D, g, g]
+        let [b, d, _, _] = x.dims();
+        let l = self.grid * self.grid;
+        let x = x.reshape([b, d, l]).swap_dims(1, 2); // [B, L, D]
+        let pos = self.pos_embed.clone();
+        let x = x + pos.clone().narrow(1, 1, l);
+        let x = match mask {
+            Some(m) => x.gather(1, index_tensor(&m.keep, d, &device)),
+            None => x,
+        };
+        let cls = self.cls_token.val() + pos.narrow(1, 0, 1);
+        let mut x = Tensor::cat(vec![cls.expand([b, 1, d]), x], 1);
+        for blk in &self.blocks {
+            x = blk.forward(x);
+        }
+        self.norm.forward(x)
+    }
+
+    fn decode(&self, latent: Tensor<3>, mask: Option<&PatchMask>) -> Tensor<3> {
+        let device = latent.device();
+        let x = self.decoder_embed.forward(latent); // [B, 1+keep, Dd]
+        let [b, n, dd] = x.dims();
+        let l = self.grid * self.grid;
+        let x = match mask {
+            Some(m) => {
+                let tokens = x.clone().narrow(1, 1, n - 1);
+                let missing = l - (n - 1);
+                let filled = if missing > 0 {
+                    Tensor::cat(
+                        vec![tokens, self.mask_token.val().expand([b, missing, dd])],
+                        1,
+                    )
+                } else {
+                    tokens
+                };
+                let unshuffled = filled.gather(1, index_tensor(&m.restore, dd, &device));
+                Tensor::cat(vec![x.narrow(1, 0, 1), unshuffled], 1)
+            }
+            None => x,
+        };
+        let mut x = x + self.decoder_pos_embed.clone();
+        for blk in &self.decoder_blocks {
+            x = blk.forward(x);
+        }
+        let x = self.decoder_pred.forward(self.decoder_norm.forward(x));
+        x.narrow(1, 1, l)
+    }
+
+    /// Prediction in [0, 1] for `[B, C, H, W]` crops, `[B, out, H, W]`.
+    /// `mask` hides patches from the encoder (MAE training; `None` = semapp2).
+    pub fn forward(&self, x: Tensor<4>, mask: Option<&PatchMask>) -> Tensor<4> {
+        let latent = self.encode(x, mask);
+        sigmoid(self.unpatchify(self.decode(latent, mask)))
+    }
+
+    pub fn num_patches(&self) -> usize {
+        self.grid * self.grid
+    }
+}
+
+/// See [`Vit::patchify`].
+pub fn patchify(x: Tensor<4>, p: usize) -> Tensor<3> {
+    let [b, c, h, w] = x.dims();
+    let (gh, gw) = (h / p, w / p);
+    x.reshape([b, c, gh, p, gw, p])
+        .permute([0, 2, 4, 3, 5, 1])
+        .reshape([b, gh * gw, p * p * c])
+}
+
+/// Inverse of [`patchify`] for a square `grid x grid` patch grid with `c` channels.
+pub fn unpatchify(x: Tensor<3>, p: usize, grid: usize, c: usize) -> Tensor<4> {
+    let [b, _, _] = x.dims();
+    x.reshape([b, grid, grid, p, p, c])
+        .permute([0, 5, 1, 3, 2, 4])
+        .reshape([b, c, grid * p, grid * p])
+}
+
+/// A seeded generator for masks (kept apart from the backend's RNG so masks
+/// are the same on every backend).
+pub fn mask_rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ 0x6d61_736b)
+}

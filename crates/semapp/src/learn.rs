@@ -1,0 +1,495 @@
+//! `semapp train` and `semapp predict`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::ProgressBar;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+
+use semapp_core::crops::{random_windows, sliding_windows, CropSampler, Symmetry};
+use semapp_core::dataset::{list_scenes, write_npy, Scene, Target};
+use semapp_core::export::{render_comparison, render_heatmap};
+use semapp_core::grid::Grid;
+use semapp_core::import::{import_map, ImportOptions, MapSource};
+use semapp_core::metrics::{score, GroundDistance};
+use semapp_core::models::{device_by_name, ModelKind, ModelSpec};
+use semapp_core::semantics::ClassSet;
+use semapp_core::train::{
+    EpochRecord, Predictor, Recipe, TargetScale, TrainConfig, TrainObserver, Trainer,
+};
+
+#[derive(Args)]
+#[command(
+    after_help = "CPU-sized defaults (this is what `semapp train` does without --paper):\n  \
+    24 windows per scene x 6 symmetries, 12 epochs (2 of warm-up), patience 5, batch 32,\n  \
+    ViT base learning rate 1e-3 (the paper: 1e-4 over ~50x more steps).\n  \
+    A tiny semapp2 on the 13 training maps of SDD takes about 20 minutes on 2 cores.\n\
+    --paper: the paper's sizes (300 windows per scene, 100 epochs, 20 of warm-up, patience 15);\n  \
+    meant for a GPU (--device wgpu or cuda, see the README).\n\n\
+    Example:\n  semapp train --data data/sdd13 --model semapp2 --preset tiny --test stanford_coupa3 --out runs/coupa3"
+)]
+pub struct TrainArgs {
+    /// Dataset directory.
+    #[arg(long, required_unless_present = "resume")]
+    pub data: Option<PathBuf>,
+    /// semapp2 (ViT), mae-semapp2 (ViT with masking) or semapp (FC-DenseNet).
+    #[arg(long, default_value = "semapp2")]
+    pub model: String,
+    /// ViT: tiny, small, base, large (decoder depth 8), large-paper (depth 1), huge.
+    /// CNN: cnn31, fcdensenet56, fcdensenet67, fcdensenet103. Default: tiny / cnn31.
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// Targets, comma-separated (one output channel each): occupancy, dwell, stops, speed.
+    #[arg(long, default_value = "occupancy")]
+    pub target: String,
+    /// Held-out test scene (never used for training or validation).
+    #[arg(long)]
+    pub test: Option<String>,
+    /// Validation scenes drawn by seed from the rest (the paper: 3).
+    #[arg(long, default_value_t = 3)]
+    pub val: usize,
+    /// Explicit validation scenes (comma-separated), instead of drawing them.
+    #[arg(long)]
+    pub val_scenes: Option<String>,
+    /// Explicit training scenes (comma-separated; default: all others with ground truth).
+    #[arg(long)]
+    pub train_scenes: Option<String>,
+    /// Run directory to create.
+    #[arg(long, required_unless_present = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue a stopped run from its last finished epoch.
+    #[arg(long, conflicts_with_all = ["data", "out"])]
+    pub resume: Option<PathBuf>,
+    /// The paper's full-size settings (for GPUs).
+    #[arg(long)]
+    pub paper: bool,
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Windows per training scene (each gives one sample per symmetry).
+    #[arg(long)]
+    pub crops_per_scene: Option<usize>,
+    /// Windows per validation scene.
+    #[arg(long, default_value_t = 16)]
+    pub val_crops: usize,
+    /// Crop side in cells.
+    #[arg(long, default_value_t = 64)]
+    pub crop_size: usize,
+    /// ViT patch side in cells (4, 8, 16, 32).
+    #[arg(long, default_value_t = 8)]
+    pub patch: usize,
+    /// Fraction of patches masked while training mae-semapp2.
+    #[arg(long, default_value_t = 0.75)]
+    pub mask_ratio: f64,
+    /// "paper" (identity, 3 rotations, 2 flips), "all", "none", or a list.
+    #[arg(long, default_value = "paper")]
+    pub symmetries: String,
+    /// Base learning rate (absolute = base x batch / 256 for the ViTs).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    #[arg(long)]
+    pub warmup: Option<f64>,
+    #[arg(long)]
+    pub patience: Option<usize>,
+    /// Training targets: "max" (each map / its maximum) or "sum" (sums to 1, the paper's ViT).
+    #[arg(long, default_value = "max")]
+    pub target_scale: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// flex (CPU), wgpu, cuda or auto.
+    #[arg(long, default_value = "flex")]
+    pub device: String,
+}
+
+#[derive(Args)]
+#[command(
+    after_help = "Examples:\n  semapp predict --run runs/coupa3 --data data/sdd13 --scene stanford_coupa3 --out pred/\n  \
+    semapp predict --run runs/coupa3 --map plaza.png --classes sdd13 --metres-per-pixel 0.05 --out pred/"
+)]
+pub struct PredictArgs {
+    /// Run directory of a trained model.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Dataset holding the scene to predict.
+    #[arg(long, requires = "scene", conflicts_with = "map")]
+    pub data: Option<PathBuf>,
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// A bare map instead: colour or index PNG.
+    #[arg(long, requires = "metres_per_pixel")]
+    pub map: Option<PathBuf>,
+    #[arg(long, default_value = "sdd13")]
+    pub classes: String,
+    #[arg(long)]
+    pub metres_per_pixel: Option<f64>,
+    #[arg(long)]
+    pub shades: Option<PathBuf>,
+    #[arg(long)]
+    pub reference: Option<PathBuf>,
+    /// Output directory (.npy grids and PNGs).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Sliding-window stride in cells (default: a quarter of the crop).
+    #[arg(long)]
+    pub stride: Option<usize>,
+    /// The paper's placement instead: this many random crops (it used 200).
+    #[arg(long)]
+    pub random_crops: Option<usize>,
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Use the last epoch's weights instead of the best.
+    #[arg(long)]
+    pub last: bool,
+    #[arg(long, default_value = "flex")]
+    pub device: String,
+    #[arg(long, default_value_t = 4)]
+    pub px_per_cell: u32,
+}
+
+fn list(spec: &str) -> Vec<String> {
+    spec.split(',')
+        .map(|s| s.trim().to_owned())
+        .filter(|s| !s.is_empty())
+        .collect()
+}
+
+fn read_scenes(data: &Path) -> Result<Vec<Scene>> {
+    let names = list_scenes(data)?;
+    names
+        .iter()
+        .map(|n| Scene::read(&data.join(n)).with_context(|| format!("reading scene {n}")))
+        .collect()
+}
+
+/// Prints one progress bar per epoch and a line per finished epoch.
+struct BarObserver {
+    bar: std::cell::RefCell<Option<ProgressBar>>,
+}
+
+impl TrainObserver for BarObserver {
+    fn on_epoch_start(&self, epoch: usize, epochs: usize, steps: usize) {
+        let bar = crate::progress_bar(steps as u64, &format!("epoch {}/{}", epoch + 1, epochs));
+        *self.bar.borrow_mut() = Some(bar);
+    }
+    fn on_step(&self, _step: usize, loss: f64, lr: f64) {
+        if let Some(b) = self.bar.borrow().as_ref() {
+            b.set_message(format!("loss {loss:.5} lr {lr:.2e}"));
+            b.inc(1);
+        }
+    }
+    fn on_epoch_end(&self, r: &EpochRecord, improved: bool) {
+        if let Some(b) = self.bar.borrow_mut().take() {
+            b.finish_and_clear();
+        }
+        println!(
+            "epoch {:>3}  train {:.6}  val {:.6}{}  lr {:.2e}  {:.0} s",
+            r.epoch,
+            r.train_loss,
+            r.val_loss,
+            if improved { " *" } else { "  " },
+            r.lr,
+            r.seconds
+        );
+    }
+}
+
+pub fn train(args: TrainArgs) -> Result<()> {
+    let device = device_by_name(&args.device)?;
+    let observer = BarObserver {
+        bar: std::cell::RefCell::new(None),
+    };
+    if let Some(dir) = &args.resume {
+        let trainer = Trainer::open(dir, device)?;
+        let scenes = read_scenes(Path::new(&trainer.config.dataset))?;
+        let done = trainer.state()?.map_or(0, |s| s.epochs_done);
+        println!("resuming {} after epoch {done}", dir.display());
+        let state = trainer.run(&scenes, &observer)?;
+        println!(
+            "best val loss {:.6} at epoch {}; weights in {}",
+            state.best_val,
+            state.best_epoch,
+            dir.join("best.bpk").display()
+        );
+        return Ok(());
+    }
+    let (Some(data), Some(out)) = (&args.data, &args.out) else {
+        bail!("--data and --out are required (or --resume)");
+    };
+    let kind = ModelKind::parse(&args.model)?;
+    let targets: Vec<Target> = list(&args.target)
+        .iter()
+        .map(|t| t.parse::<Target>().map_err(anyhow::Error::msg))
+        .collect::<Result<_>>()?;
+    let scenes = read_scenes(data)?;
+    let with_gt: Vec<&Scene> = scenes
+        .iter()
+        .filter(|s| targets.iter().all(|&t| s.target(t).is_some()))
+        .collect();
+    let fits = |s: &&Scene| s.meta.width >= args.crop_size && s.meta.height >= args.crop_size;
+    if let Some(t) = &args.test {
+        if !scenes.iter().any(|s| &s.meta.name == t) {
+            bail!("test scene {t} is not in {}", data.display());
+        }
+    }
+    let mut pool: Vec<String> = with_gt
+        .iter()
+        .filter(|s| Some(&s.meta.name) != args.test.as_ref())
+        .filter(|s| {
+            let ok = fits(s);
+            if !ok {
+                println!(
+                    "skipping {}: {}x{} cells is smaller than a {} crop",
+                    s.meta.name, s.meta.width, s.meta.height, args.crop_size
+                );
+            }
+            ok
+        })
+        .map(|s| s.meta.name.clone())
+        .collect();
+    let val_scenes = match &args.val_scenes {
+        Some(v) => list(v),
+        None => {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+            pool.shuffle(&mut rng);
+            pool.iter().take(args.val).cloned().collect()
+        }
+    };
+    let train_scenes = match &args.train_scenes {
+        Some(t) => list(t),
+        None => {
+            let mut t: Vec<String> = pool
+                .iter()
+                .filter(|n| !val_scenes.contains(n))
+                .cloned()
+                .collect();
+            t.sort();
+            t
+        }
+    };
+    if train_scenes.is_empty() {
+        bail!(
+            "no training scene left (scenes with {} ground truth that fit a {} crop)",
+            args.target,
+            args.crop_size
+        );
+    }
+    let in_channels = scenes[0].semantics.channels();
+    let preset = args.preset.clone().unwrap_or_else(|| {
+        if kind == ModelKind::Semapp {
+            "cnn31"
+        } else {
+            "tiny"
+        }
+        .to_owned()
+    });
+    let spec = ModelSpec::new(
+        kind,
+        &preset,
+        in_channels,
+        targets,
+        args.crop_size,
+        args.patch,
+        args.mask_ratio,
+    )?;
+    let mut recipe = Recipe::for_kind(kind);
+    if !args.paper {
+        // A few hundred steps instead of the paper's ~10^4: a larger rate for
+        // the ViTs (absolute 1.25e-4 at batch 32) so that they get somewhere.
+        recipe.epochs = 12;
+        recipe.patience = 5;
+        if kind != ModelKind::Semapp {
+            recipe.warmup_epochs = 2.0;
+            recipe.base_lr = 1e-3;
+        }
+    }
+    if let Some(e) = args.epochs {
+        recipe.epochs = e;
+    }
+    if let Some(b) = args.batch {
+        recipe.batch_size = b;
+    }
+    if let Some(lr) = args.lr {
+        recipe.base_lr = lr;
+    }
+    if let Some(w) = args.warmup {
+        recipe.warmup_epochs = w;
+    }
+    if let Some(p) = args.patience {
+        recipe.patience = p;
+    }
+    let target_scale = match args.target_scale.as_str() {
+        "max" => TargetScale::Max,
+        "sum" => TargetScale::Sum,
+        other => bail!("--target-scale {other}: use max or sum"),
+    };
+    let config = TrainConfig {
+        model: spec,
+        recipe,
+        crops: CropSampler {
+            size: args.crop_size,
+            per_scene: args
+                .crops_per_scene
+                .unwrap_or(if args.paper { 300 } else { 24 }),
+            min_mass: 0.0,
+            seed: args.seed,
+        },
+        symmetries: Symmetry::parse_list(&args.symmetries)?,
+        val_crops_per_scene: args.val_crops,
+        target_scale,
+        train_scenes,
+        val_scenes,
+        seed: args.seed,
+        dataset: std::fs::canonicalize(data)
+            .unwrap_or_else(|_| data.clone())
+            .display()
+            .to_string(),
+    };
+    println!(
+        "{} ({}) on {}: train {:?}, validate {:?}{}",
+        config.model.kind,
+        config.model.preset,
+        config
+            .model
+            .targets
+            .iter()
+            .map(|t| t.name())
+            .collect::<Vec<_>>()
+            .join("+"),
+        config.train_scenes,
+        config.val_scenes,
+        args.test
+            .as_ref()
+            .map_or(String::new(), |t| format!(", test {t} held out"))
+    );
+    let trainer = Trainer::create(config, out, device)?;
+    let start = Instant::now();
+    let state = trainer.run(&scenes, &observer)?;
+    println!(
+        "done in {:.1} min: best val loss {:.6} at epoch {}{}; run in {}",
+        start.elapsed().as_secs_f64() / 60.0,
+        state.best_val,
+        state.best_epoch,
+        if state.stopped_early {
+            " (stopped early)"
+        } else {
+            ""
+        },
+        out.display()
+    );
+    Ok(())
+}
+
+pub fn predict(args: PredictArgs) -> Result<()> {
+    let device = device_by_name(&args.device)?;
+    let predictor = Predictor::load(&args.run, args.last, device)?;
+    let scene = match (&args.data, &args.scene, &args.map) {
+        (Some(d), Some(s), _) => Scene::read(&d.join(s))?,
+        (None, _, Some(map)) => {
+            let src = MapSource {
+                name: map
+                    .file_stem()
+                    .map(|s| {
+                        s.to_string_lossy().replace(
+                            |c: char| !c.is_ascii_alphanumeric() && c != '-' && c != '_',
+                            "_",
+                        )
+                    })
+                    .unwrap_or_else(|| "map".into()),
+                map: map.clone(),
+                class_set: ClassSet::resolve(&args.classes)?,
+                metres_per_pixel: args.metres_per_pixel.unwrap_or(0.0),
+                shades: args.shades.clone(),
+                tracks: None,
+                reference: args.reference.clone(),
+            };
+            import_map(&src, &ImportOptions::default())?
+        }
+        _ => bail!("give --data and --scene, or --map"),
+    };
+    if scene.semantics.channels() != predictor.spec.in_channels() {
+        bail!(
+            "scene {} has {} semantic channels ({}), the model was trained on {}",
+            scene.meta.name,
+            scene.semantics.channels(),
+            scene.meta.class_set.name,
+            predictor.spec.in_channels()
+        );
+    }
+    let size = predictor.crop_size;
+    let (w, h) = (scene.meta.width.max(size), scene.meta.height.max(size));
+    let windows = match args.random_crops {
+        Some(n) => random_windows(w, h, size, n, 0),
+        None => sliding_windows(w, h, size, args.stride.unwrap_or((size / 4).max(1)))?,
+    };
+    let bar = crate::progress_bar(1, "predicting");
+    let start = Instant::now();
+    let (grids, coverage) = predictor.predict_map(&scene.semantics, &windows, args.batch)?;
+    bar.finish_and_clear();
+    println!(
+        "{}: {} windows of {size} cells in {:.2} s, coverage {:.1}%",
+        scene.meta.name,
+        windows.len(),
+        start.elapsed().as_secs_f64(),
+        100.0 * coverage
+    );
+    std::fs::create_dir_all(&args.out)?;
+    let name = &scene.meta.name;
+    for (grid, &t) in grids.iter().zip(&predictor.spec.targets) {
+        let npy = args.out.join(format!("{name}_{t}.npy"));
+        write_npy(
+            &npy,
+            &[grid.height() as u64, grid.width() as u64],
+            grid.data(),
+        )?;
+        save_png(
+            &render_heatmap(grid, args.px_per_cell, None),
+            &args.out.join(format!("{name}_{t}.png")),
+        )?;
+        if let Some(r) = &scene.reference {
+            save_png(
+                &render_heatmap(grid, args.px_per_cell, Some(r)),
+                &args.out.join(format!("{name}_{t}_overlay.png")),
+            )?;
+        }
+        if let Some(truth) = scene.target(t) {
+            if t.is_distribution() {
+                let s = score(truth, grid, scene.meta.cell_m, GroundDistance::Manhattan)?;
+                println!("{t} vs ground truth:");
+                for line in s.to_string().lines() {
+                    println!("    {line}");
+                }
+                save_png(
+                    &render_comparison(truth, grid, args.px_per_cell),
+                    &args.out.join(format!("{name}_{t}_vs_truth.png")),
+                )?;
+            } else {
+                println!(
+                    "{t}: mean absolute error {:.3} m/s over cells with ground truth",
+                    speed_mae(truth, grid)
+                );
+            }
+        }
+    }
+    println!("wrote predictions to {}", args.out.display());
+    Ok(())
+}
+
+fn speed_mae(truth: &Grid, pred: &Grid) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for (&t, &p) in truth.data().iter().zip(pred.data()) {
+        if t > 0.0 {
+            s += (t - p).abs() as f64;
+            n += 1;
+        }
+    }
+    s / n.max(1) as f64
+}
+
+fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
+    img.save(path)
+        .with_context(|| format!("writing {}", path.display()))
+}
