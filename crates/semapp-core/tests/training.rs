@@ -1,53 +1,19 @@
 //! Training end to end on a tiny synthetic scene: resumption is exact and
 //! a trained model predicts whole maps.
 
+mod common;
+
+use common::stripes;
+
 use burn::prelude::Device;
 use semapp_core::crops::{sliding_windows, CropSampler, Symmetry};
-use semapp_core::dataset::{Provenance, Scene, SceneMeta, Target};
-use semapp_core::grid::{Grid, Layers};
+use semapp_core::dataset::Target;
 use semapp_core::models::{ModelKind, ModelSpec};
-use semapp_core::semantics::ClassSet;
 use semapp_core::train::{Predictor, Recipe, Silent, TargetScale, TrainConfig, Trainer};
 
 /// burn's random generator is per process, not per device: runs in parallel
 /// test threads would draw from it in an arbitrary interleaving.
 static RNG_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-/// Pavement stripes on terrain; people walk on the pavement.
-fn stripes(name: &str, offset: usize) -> Scene {
-    let set = ClassSet::ynet5();
-    let (w, h) = (32, 32);
-    let mut sem = Layers::zeros(set.len(), w, h);
-    let mut occ = Grid::zeros(w, h);
-    for r in 0..h {
-        for c in 0..w {
-            let pave = (c + offset) % 10 < 3 || (r + offset) % 12 < 2;
-            let ch = if pave { 0 } else { 3 };
-            sem.channel_mut(ch)[r * w + c] = 1.0;
-            if pave {
-                occ.set(c, r, 1.0);
-            }
-        }
-    }
-    occ.normalize_sum();
-    Scene {
-        meta: SceneMeta {
-            name: name.into(),
-            cell_m: 0.4,
-            width: w,
-            height: h,
-            track_count: None,
-            class_set: set,
-            provenance: Provenance::default(),
-        },
-        semantics: sem,
-        occupancy: Some(occ),
-        dwell: None,
-        stops: None,
-        speed: None,
-        reference: None,
-    }
-}
 
 fn config(kind: ModelKind, preset: &str) -> TrainConfig {
     let model = ModelSpec::new(kind, preset, 5, vec![Target::Occupancy], 16, 4, 0.5).unwrap();

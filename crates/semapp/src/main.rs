@@ -1,5 +1,6 @@
 //! `semapp`: learn priors of human motion from semantic maps.
 
+mod evaluate;
 mod example;
 mod inspect;
 mod learn;
@@ -49,6 +50,9 @@ enum Command {
     Train(learn::TrainArgs),
     /// Predict whole-map priors with a trained model (and score them if the scene has ground truth).
     Predict(learn::PredictArgs),
+    /// Evaluate methods: leave-one-map-out cross-validation with baselines and reports.
+    #[command(subcommand)]
+    Eval(evaluate::EvalCommand),
     /// Run the whole data path on the built-in example scene.
     Example(example::ExampleArgs),
 }
@@ -411,6 +415,7 @@ fn main() -> Result<()> {
         Command::Score(args) => inspect::run_score(args),
         Command::Train(args) => learn::train(args),
         Command::Predict(args) => learn::predict(args),
+        Command::Eval(cmd) => evaluate::run(cmd),
         Command::Example(args) => example::run(args),
     }
 }

@@ -3,6 +3,10 @@
 
 use std::path::PathBuf;
 
+use semapp_core::dataset::{Provenance, Scene, SceneMeta};
+use semapp_core::grid::{Grid, Layers};
+use semapp_core::semantics::ClassSet;
+
 /// The real SDD material in `../shared/data` beside the checkout (or
 /// `$SEMAPP_SHARED_DATA`); `None`, with a message saying why the test is
 /// skipped, when it is absent.
@@ -39,4 +43,40 @@ pub fn pearson(a: &[f32], b: &[f32]) -> f64 {
         sbb += dy * dy;
     }
     sab / (saa * sbb).sqrt()
+}
+
+/// Pavement stripes on terrain; people walk on the pavement.
+pub fn stripes(name: &str, offset: usize) -> Scene {
+    let set = ClassSet::ynet5();
+    let (w, h) = (32, 32);
+    let mut sem = Layers::zeros(set.len(), w, h);
+    let mut occ = Grid::zeros(w, h);
+    for r in 0..h {
+        for c in 0..w {
+            let pave = (c + offset) % 10 < 3 || (r + offset) % 12 < 2;
+            let ch = if pave { 0 } else { 3 };
+            sem.channel_mut(ch)[r * w + c] = 1.0;
+            if pave {
+                occ.set(c, r, 1.0);
+            }
+        }
+    }
+    occ.normalize_sum();
+    Scene {
+        meta: SceneMeta {
+            name: name.into(),
+            cell_m: 0.4,
+            width: w,
+            height: h,
+            track_count: None,
+            class_set: set,
+            provenance: Provenance::default(),
+        },
+        semantics: sem,
+        occupancy: Some(occ),
+        dwell: None,
+        stops: None,
+        speed: None,
+        reference: None,
+    }
 }

@@ -1,0 +1,421 @@
+//! Leave-one-map-out cross-validation: every method on the same folds, the
+//! same validation draws, the same crops and seeds; folds run one after
+//! another and a killed run resumes from the finished (fold, method) pairs.
+//!
+//! Layout of the output directory:
+//! ```text
+//! <out>/crossval.json                 the configuration (checked on resume)
+//! <out>/folds/<test>/<method>.json    metrics of one method on one test map
+//! <out>/folds/<test>/<method>.npy     its whole-map prediction
+//! <out>/folds/<test>/<method>/        its training run (networks only)
+//! <out>/figures/<test>_*.png          pictures per test map
+//! <out>/report.json, report.md        the summary (see `report`)
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::prelude::Device;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::report::{CrossvalReport, MapResult, MetricRow};
+use super::{uniform_walkable_prior, ClassPrior, EvalError};
+use crate::crops::{sliding_windows, CropSampler, Symmetry};
+use crate::dataset::{read_npy, write_npy, Scene, Target};
+use crate::export::{render_comparison, render_heatmap, render_semantics};
+use crate::grid::Grid;
+use crate::metrics::{score, GroundDistance, MetricsError};
+use crate::models::{ModelKind, ModelSpec};
+use crate::train::{
+    Predictor, Recipe, TargetScale, TrainConfig, TrainError, TrainObserver, Trainer,
+};
+
+#[derive(Debug, thiserror::Error)]
+pub enum CrossvalError {
+    #[error(transparent)]
+    Eval(#[from] EvalError),
+    #[error(transparent)]
+    Train(#[from] TrainError),
+    #[error(transparent)]
+    Metrics(#[from] MetricsError),
+    #[error(transparent)]
+    Models(#[from] crate::models::ModelsError),
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    #[error(transparent)]
+    Crops(#[from] crate::crops::CropsError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+    #[error("cross-validation setup: {0}")]
+    Setup(String),
+}
+
+type Result<T> = std::result::Result<T, CrossvalError>;
+
+/// A method under evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "type")]
+pub enum Method {
+    Network {
+        kind: ModelKind,
+        preset: String,
+        mask_ratio: f64,
+    },
+    /// Uniform prior over walkable cells.
+    Uniform,
+    /// Per-class mean density from the training maps.
+    ClassPrior,
+}
+
+impl Method {
+    /// `semapp2[:preset]`, `mae-semapp2[:preset]`, `semapp[:preset]`, `uniform`, `class-prior`.
+    pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self> {
+        let (name, preset) = spec.split_once(':').unwrap_or((spec, ""));
+        match name {
+            "uniform" => Ok(Method::Uniform),
+            "class-prior" => Ok(Method::ClassPrior),
+            other => {
+                let kind = ModelKind::parse(other)?;
+                let preset = if preset.is_empty() {
+                    if kind == ModelKind::Semapp {
+                        "cnn31"
+                    } else {
+                        "tiny"
+                    }
+                    .to_string()
+                } else {
+                    preset.to_string()
+                };
+                Ok(Method::Network {
+                    kind,
+                    preset,
+                    mask_ratio: if kind == ModelKind::MaeSemapp2 {
+                        mask_ratio
+                    } else {
+                        0.0
+                    },
+                })
+            }
+        }
+    }
+
+    /// Name used in file names and tables.
+    pub fn label(&self) -> String {
+        match self {
+            Method::Uniform => "uniform".into(),
+            Method::ClassPrior => "class-prior".into(),
+            Method::Network {
+                kind,
+                preset,
+                mask_ratio,
+            } => match kind {
+                ModelKind::MaeSemapp2 => {
+                    format!(
+                        "{kind}-{preset}-m{:02}",
+                        (mask_ratio * 100.0).round() as u32
+                    )
+                }
+                _ => format!("{kind}-{preset}"),
+            },
+        }
+    }
+}
+
+/// Everything a cross-validation depends on (saved as `crossval.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CrossvalConfig {
+    pub methods: Vec<Method>,
+    pub target: Target,
+    /// Test maps, one fold each.
+    pub folds: Vec<String>,
+    /// Validation maps per fold, drawn by seed from the non-test maps.
+    pub val_count: usize,
+    pub seed: u64,
+    pub crop_size: usize,
+    pub patch: usize,
+    pub vit_recipe: Recipe,
+    pub cnn_recipe: Recipe,
+    pub crops: CropSampler,
+    pub symmetries: Vec<Symmetry>,
+    pub val_crops_per_scene: usize,
+    pub target_scale: TargetScale,
+    /// Sliding-window stride for whole-map prediction.
+    pub stride: usize,
+    pub ground: GroundDistanceName,
+    pub dataset: String,
+}
+
+/// Serializable ground distance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundDistanceName {
+    Manhattan,
+    Euclidean,
+}
+
+impl From<GroundDistanceName> for GroundDistance {
+    fn from(g: GroundDistanceName) -> Self {
+        match g {
+            GroundDistanceName::Manhattan => GroundDistance::Manhattan,
+            GroundDistanceName::Euclidean => GroundDistance::Euclidean,
+        }
+    }
+}
+
+/// Progress of a cross-validation.
+pub trait CrossvalObserver: TrainObserver {
+    fn on_task(&self, _fold: usize, _folds: usize, _test: &str, _method: &str, _resumed: bool) {}
+    fn on_result(&self, _result: &MapResult) {}
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CrossvalError + '_ {
+    move |source| CrossvalError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(v).map_err(|e| CrossvalError::Invalid {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(path))?;
+    std::fs::write(tmp.path(), text).map_err(io(path))?;
+    tmp.persist(path).map_err(|e| CrossvalError::Io {
+        path: path.to_owned(),
+        source: e.error,
+    })?;
+    Ok(())
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(io(path))?;
+    serde_json::from_str(&text).map_err(|e| CrossvalError::Invalid {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}
+
+/// The split of one fold: the same for every method.
+pub fn fold_split(
+    cfg: &CrossvalConfig,
+    scenes: &[Scene],
+    test: &str,
+) -> (Vec<String>, Vec<String>) {
+    let mut pool: Vec<String> = scenes
+        .iter()
+        .filter(|s| s.meta.name != test)
+        .filter(|s| s.target(cfg.target).is_some())
+        .filter(|s| s.meta.width >= cfg.crop_size && s.meta.height >= cfg.crop_size)
+        .map(|s| s.meta.name.clone())
+        .collect();
+    pool.sort();
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(test));
+    pool.shuffle(&mut rng);
+    let val: Vec<String> = pool.iter().take(cfg.val_count).cloned().collect();
+    let mut train: Vec<String> = pool.into_iter().skip(cfg.val_count).collect();
+    train.sort();
+    (train, val)
+}
+
+fn fnv(s: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in s.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// Runs (or resumes) the cross-validation and writes the report.
+pub fn run_crossval(
+    cfg: &CrossvalConfig,
+    scenes: &[Scene],
+    out: &Path,
+    device: Device,
+    observer: &dyn CrossvalObserver,
+) -> Result<CrossvalReport> {
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let cfg_path = out.join("crossval.json");
+    if cfg_path.exists() {
+        let old: CrossvalConfig = read_json(&cfg_path)?;
+        if &old != cfg {
+            return Err(CrossvalError::Setup(format!(
+                "{} holds a cross-validation with another configuration; use another --out",
+                out.display()
+            )));
+        }
+    } else {
+        write_json(&cfg_path, cfg)?;
+    }
+    let find = |n: &str| scenes.iter().find(|s| s.meta.name == n);
+    for t in &cfg.folds {
+        let s = find(t)
+            .ok_or_else(|| CrossvalError::Setup(format!("test map {t} not in the dataset")))?;
+        if s.target(cfg.target).is_none() {
+            return Err(CrossvalError::Setup(format!(
+                "test map {t} has no {} ground truth",
+                cfg.target
+            )));
+        }
+    }
+    let figures = out.join("figures");
+    std::fs::create_dir_all(&figures).map_err(io(&figures))?;
+    let mut results = Vec::new();
+    for (fi, test_name) in cfg.folds.iter().enumerate() {
+        let test = find(test_name).ok_or_else(|| {
+            CrossvalError::Setup(format!("test map {test_name} not in the dataset"))
+        })?;
+        let truth = test
+            .target(cfg.target)
+            .ok_or_else(|| CrossvalError::Setup(format!("{test_name}: no ground truth")))?;
+        let (train, val) = fold_split(cfg, scenes, test_name);
+        if train.is_empty() {
+            return Err(CrossvalError::Setup(format!(
+                "fold {test_name}: no training map left"
+            )));
+        }
+        let fold_dir = out.join("folds").join(test_name);
+        std::fs::create_dir_all(&fold_dir).map_err(io(&fold_dir))?;
+        let px = 4;
+        let sem_png = figures.join(format!("{test_name}_semantics.png"));
+        save_png(
+            &render_semantics(&test.semantics, &test.meta.class_set, px),
+            &sem_png,
+        )?;
+        save_png(
+            &render_heatmap(truth, px, None),
+            &figures.join(format!("{test_name}_truth.png")),
+        )?;
+        for method in &cfg.methods {
+            let label = method.label();
+            let res_path = fold_dir.join(format!("{label}.json"));
+            if res_path.exists() {
+                observer.on_task(fi, cfg.folds.len(), test_name, &label, true);
+                let r: MapResult = read_json(&res_path)?;
+                results.push(r);
+                continue;
+            }
+            observer.on_task(fi, cfg.folds.len(), test_name, &label, false);
+            let start = Instant::now();
+            let prediction = match method {
+                Method::Uniform => uniform_walkable_prior(test)?,
+                Method::ClassPrior => {
+                    let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
+                    ClassPrior::fit(&refs, cfg.target)?.predict(test)?
+                }
+                Method::Network {
+                    kind,
+                    preset,
+                    mask_ratio,
+                } => {
+                    let run_dir = fold_dir.join(&label);
+                    let spec = ModelSpec::new(
+                        *kind,
+                        preset,
+                        test.semantics.channels(),
+                        vec![cfg.target],
+                        cfg.crop_size,
+                        cfg.patch,
+                        *mask_ratio,
+                    )?;
+                    let tc = TrainConfig {
+                        model: spec,
+                        recipe: if *kind == ModelKind::Semapp {
+                            cfg.cnn_recipe.clone()
+                        } else {
+                            cfg.vit_recipe.clone()
+                        },
+                        crops: cfg.crops.clone(),
+                        symmetries: cfg.symmetries.clone(),
+                        val_crops_per_scene: cfg.val_crops_per_scene,
+                        target_scale: cfg.target_scale,
+                        train_scenes: train.clone(),
+                        val_scenes: val.clone(),
+                        seed: cfg.seed,
+                        dataset: cfg.dataset.clone(),
+                    };
+                    let trainer = if run_dir.join("config.json").exists() {
+                        Trainer::open(&run_dir, device.clone())?
+                    } else {
+                        Trainer::create(tc, &run_dir, device.clone())?
+                    };
+                    trainer.run(scenes, observer)?;
+                    let predictor = Predictor::load(&run_dir, false, device.clone())?;
+                    let size = cfg.crop_size;
+                    let (w, h) = (test.meta.width.max(size), test.meta.height.max(size));
+                    let windows = sliding_windows(w, h, size, cfg.stride)?;
+                    let (grids, _) = predictor.predict_map(&test.semantics, &windows, 32)?;
+                    grids
+                        .into_iter()
+                        .next()
+                        .unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height))
+                }
+            };
+            let s = score(truth, &prediction, test.meta.cell_m, cfg.ground.into())?;
+            let npy = fold_dir.join(format!("{label}.npy"));
+            write_npy(
+                &npy,
+                &[prediction.height() as u64, prediction.width() as u64],
+                prediction.data(),
+            )?;
+            save_png(
+                &render_heatmap(&prediction, px, None),
+                &figures.join(format!("{test_name}_{label}.png")),
+            )?;
+            save_png(
+                &render_comparison(truth, &prediction, px),
+                &figures.join(format!("{test_name}_{label}_vs_truth.png")),
+            )?;
+            let r = MapResult {
+                test: test_name.clone(),
+                method: label,
+                train: train.clone(),
+                val: val.clone(),
+                metrics: MetricRow::from(&s),
+                seconds: start.elapsed().as_secs_f64(),
+            };
+            write_json(&res_path, &r)?;
+            observer.on_result(&r);
+            results.push(r);
+        }
+    }
+    let report = CrossvalReport::build(cfg, results);
+    write_json(&out.join("report.json"), &report)?;
+    let md = out.join("report.md");
+    std::fs::write(&md, report.to_markdown()).map_err(io(&md))?;
+    Ok(report)
+}
+
+/// Reads a finished method's prediction back (for figures and re-scoring).
+pub fn read_prediction(out: &Path, test: &str, label: &str) -> Result<Grid> {
+    let p = out.join("folds").join(test).join(format!("{label}.npy"));
+    let (shape, data) = read_npy(&p)?;
+    let [h, w] = shape[..] else {
+        return Err(CrossvalError::Invalid {
+            path: p,
+            message: format!("expected [H, W], got {shape:?}"),
+        });
+    };
+    Grid::from_vec(w, h, data).ok_or(CrossvalError::Invalid {
+        path: p,
+        message: "size mismatch".into(),
+    })
+}
+
+fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
+    img.save(path).map_err(|e| CrossvalError::Invalid {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}

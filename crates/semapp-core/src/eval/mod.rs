@@ -1,0 +1,206 @@
+//! Evaluation: leave-one-map-out cross-validation, the baselines that need
+//! no network, paired statistics and reports.
+
+pub mod crossval;
+pub mod report;
+pub mod stats;
+
+use crate::dataset::{Scene, Target};
+use crate::grid::Grid;
+use crate::semantics::ChannelKind;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("scene \"{0}\" has no walkable cell for a uniform prior")]
+    NothingWalkable(String),
+    #[error("no training scene has {0} ground truth for the class prior")]
+    NoTrainingTruth(Target),
+    #[error("scenes use different class sets ({0} and {1})")]
+    ClassSetMismatch(String, String),
+    #[error("the class prior is zero everywhere on scene \"{0}\"")]
+    EmptyPrior(String),
+}
+
+/// The semantic class prior: each exclusive class's mean ground-truth
+/// density over the training maps (each map's ground truth scaled to mean 1
+/// per cell, so maps of different sizes weigh alike), spread over a test
+/// map by its class fractions and normalised to sum 1. It shows how much
+/// of a prior the classes alone explain, before any context.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClassPrior {
+    pub target: Target,
+    /// Mean density per channel (0 for overlays, which are not used).
+    pub density: Vec<f64>,
+}
+
+impl ClassPrior {
+    pub fn fit(train: &[&Scene], target: Target) -> Result<Self, EvalError> {
+        let first = train
+            .iter()
+            .find(|s| s.target(target).is_some())
+            .ok_or(EvalError::NoTrainingTruth(target))?;
+        let set = &first.meta.class_set;
+        let nc = set.len();
+        let (mut mass, mut area) = (vec![0f64; nc], vec![0f64; nc]);
+        for s in train {
+            let Some(gt) = s.target(target) else { continue };
+            if s.meta.class_set.channels != set.channels {
+                return Err(EvalError::ClassSetMismatch(
+                    set.name.clone(),
+                    s.meta.class_set.name.clone(),
+                ));
+            }
+            let mean = gt.sum() / gt.len().max(1) as f64;
+            if mean <= 0.0 {
+                continue;
+            }
+            for (c, ch) in set.channels.iter().enumerate() {
+                if ch.kind != ChannelKind::Exclusive {
+                    continue;
+                }
+                for (&f, &g) in s.semantics.channel(c).iter().zip(gt.data()) {
+                    mass[c] += f as f64 * g as f64 / mean;
+                    area[c] += f as f64;
+                }
+            }
+        }
+        let density = mass
+            .iter()
+            .zip(&area)
+            .map(|(m, a)| if *a > 0.0 { m / a } else { 0.0 })
+            .collect();
+        Ok(Self { target, density })
+    }
+
+    pub fn predict(&self, scene: &Scene) -> Result<Grid, EvalError> {
+        let (w, h) = (scene.meta.width, scene.meta.height);
+        let mut g = Grid::zeros(w, h);
+        for (c, &d) in self.density.iter().enumerate() {
+            if d == 0.0 || c >= scene.semantics.channels() {
+                continue;
+            }
+            for (v, &f) in g.data_mut().iter_mut().zip(scene.semantics.channel(c)) {
+                *v += (f as f64 * d) as f32;
+            }
+        }
+        if self.target.is_distribution() && !g.normalize_sum() {
+            return Err(EvalError::EmptyPrior(scene.meta.name.clone()));
+        }
+        Ok(g)
+    }
+}
+
+/// The uniform prior over walkable cells: each cell weighted by the fraction
+/// of its area covered by walkable classes ([`ClassSet::walkable`]),
+/// normalised to sum 1.
+///
+/// [`ClassSet::walkable`]: crate::semantics::ClassSet::walkable
+pub fn uniform_walkable_prior(scene: &Scene) -> Result<Grid, EvalError> {
+    let set = &scene.meta.class_set;
+    let (w, h) = (scene.semantics.width(), scene.semantics.height());
+    let mut g = Grid::zeros(w, h);
+    for (c, walkable) in set.walkable().into_iter().enumerate() {
+        if walkable {
+            for (d, &s) in g.data_mut().iter_mut().zip(scene.semantics.channel(c)) {
+                *d += s;
+            }
+        }
+    }
+    if !g.normalize_sum() {
+        return Err(EvalError::NothingWalkable(scene.meta.name.clone()));
+    }
+    Ok(g)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{Provenance, SceneMeta};
+    use crate::grid::Layers;
+    use crate::semantics::ClassSet;
+
+    /// A scene whose classes have uniform densities: pavement 3, terrain 1,
+    /// road 0, laid out as stripes shifted by `offset` (same proportions).
+    fn uniform_density_scene(name: &str, offset: usize) -> Scene {
+        let set = ClassSet::ynet5();
+        let (w, h) = (12, 6);
+        let mut sem = Layers::zeros(set.len(), w, h);
+        let mut gt = Grid::zeros(w, h);
+        for r in 0..h {
+            for c in 0..w {
+                let (ch, d) = match (c + offset) % 6 {
+                    0 | 1 => (0, 3.0), // pavement
+                    2 | 3 => (3, 1.0), // terrain
+                    _ => (1, 0.0),     // road
+                };
+                sem.channel_mut(ch)[r * w + c] = 1.0;
+                gt.set(c, r, d);
+            }
+        }
+        gt.normalize_sum();
+        Scene {
+            meta: SceneMeta {
+                name: name.into(),
+                cell_m: 0.4,
+                width: w,
+                height: h,
+                track_count: None,
+                class_set: set,
+                provenance: Provenance::default(),
+            },
+            semantics: sem,
+            occupancy: Some(gt),
+            dwell: None,
+            stops: None,
+            speed: None,
+            reference: None,
+        }
+    }
+
+    #[test]
+    fn class_prior_is_exact_on_uniform_density_classes() {
+        let train = [uniform_density_scene("a", 0), uniform_density_scene("b", 1)];
+        let refs: Vec<&Scene> = train.iter().collect();
+        let prior = ClassPrior::fit(&refs, Target::Occupancy).unwrap();
+        // Densities in units of the map mean (here 4/3): 3 / (4/3), 1 / (4/3), 0.
+        assert!((prior.density[0] - 2.25).abs() < 1e-6);
+        assert!((prior.density[3] - 0.75).abs() < 1e-6);
+        assert_eq!(prior.density[1], 0.0);
+        let test = uniform_density_scene("t", 4);
+        let pred = prior.predict(&test).unwrap();
+        for (p, t) in pred
+            .data()
+            .iter()
+            .zip(test.occupancy.as_ref().unwrap().data())
+        {
+            assert!((p - t).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn uniform_prior_spreads_over_walkable_area_only() {
+        let set = ClassSet::ynet5(); // 0 pavement, 2 structure
+        let mut sem = Layers::zeros(5, 2, 1);
+        sem.channel_mut(0).copy_from_slice(&[1.0, 0.25]);
+        sem.channel_mut(2).copy_from_slice(&[0.0, 0.75]);
+        let scene = Scene {
+            meta: SceneMeta {
+                name: "t".into(),
+                cell_m: 1.0,
+                width: 2,
+                height: 1,
+                track_count: None,
+                class_set: set,
+                provenance: Provenance::default(),
+            },
+            semantics: sem,
+            occupancy: None,
+            dwell: None,
+            stops: None,
+            speed: None,
+            reference: None,
+        };
+        let g = uniform_walkable_prior(&scene).unwrap();
+        assert_eq!(g.data(), &[0.8, 0.2]);
+    }
+}
