@@ -123,11 +123,27 @@ impl Recipe {
         }
     }
 
+    /// The paper's recipe for `kind`.
     pub fn for_kind(kind: ModelKind) -> Self {
         match kind {
             ModelKind::Semapp => Self::paper_cnn(),
             _ => Self::paper_vit(),
         }
+    }
+
+    /// CPU-sized: 12 epochs, patience 5, and for the ViTs 2 warm-up epochs
+    /// and base lr 1e-3 (absolute 1.25e-4 at batch 32). A few hundred steps
+    /// instead of the paper's ~10^4; at the paper's 1e-4 the model barely
+    /// moves in that many (see docs/models.md).
+    pub fn cpu_sized(kind: ModelKind) -> Self {
+        let mut r = Self::for_kind(kind);
+        r.epochs = 12;
+        r.patience = 5;
+        if kind != ModelKind::Semapp {
+            r.warmup_epochs = 2.0;
+            r.base_lr = 1e-3;
+        }
+        r
     }
 }
 
@@ -350,7 +366,7 @@ pub struct Trainer {
     device: Device,
 }
 
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(|e| TrainError::Run {
         path: path.to_owned(),
         message: e.to_string(),
@@ -369,7 +385,7 @@ fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(io(path))?;
     serde_json::from_str(&text).map_err(|e| TrainError::Run {
         path: path.to_owned(),

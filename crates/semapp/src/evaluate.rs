@@ -5,16 +5,14 @@ use std::time::Instant;
 
 use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
-use indicatif::ProgressBar;
 
-use semapp_core::crops::{CropSampler, Symmetry};
+use crate::learn::BarObserver;
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::eval::crossval::{
     run_crossval, CrossvalConfig, CrossvalObserver, GroundDistanceName, Method,
 };
 use semapp_core::eval::report::MapResult;
-use semapp_core::models::device_by_name;
-use semapp_core::train::{EpochRecord, Recipe, TargetScale, TrainObserver};
+use semapp_core::models::{device_by_name, ModelKind};
 
 #[derive(Subcommand)]
 pub enum EvalCommand {
@@ -31,13 +29,16 @@ pub enum EvalCommand {
     --target occupancy --out results/sdd13-occupancy"
 )]
 pub struct CrossvalArgs {
+    /// Dataset directory.
     #[arg(long)]
     pub data: PathBuf,
     /// Comma-separated methods.
     #[arg(long, default_value = "semapp2,mae-semapp2,semapp,uniform,class-prior")]
     pub models: String,
+    /// Ground truth to predict and score: occupancy, dwell or stops.
     #[arg(long, default_value = "occupancy")]
     pub target: Target,
+    /// Output directory (reports, figures, per-fold runs); rerun with the same arguments to resume.
     #[arg(long)]
     pub out: PathBuf,
     /// Test maps (default: every map with ground truth that fits a crop).
@@ -46,61 +47,20 @@ pub struct CrossvalArgs {
     /// Leave these maps out as test maps (the paper never tested on gates0: --exclude-folds stanford_gates0).
     #[arg(long)]
     pub exclude_folds: Option<String>,
+    /// Validation maps per fold, drawn by seed from the non-test maps (the paper: 3).
     #[arg(long, default_value_t = 3)]
     pub val: usize,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    #[arg(long)]
-    pub paper: bool,
-    #[arg(long)]
-    pub epochs: Option<usize>,
-    #[arg(long)]
-    pub crops_per_scene: Option<usize>,
-    #[arg(long, default_value_t = 16)]
-    pub val_crops: usize,
-    #[arg(long, default_value_t = 64)]
-    pub crop_size: usize,
-    #[arg(long, default_value_t = 8)]
-    pub patch: usize,
-    #[arg(long, default_value_t = 0.75)]
-    pub mask_ratio: f64,
-    #[arg(long, default_value = "paper")]
-    pub symmetries: String,
+    #[command(flatten)]
+    pub flags: crate::learn::TrainingFlags,
     /// Sliding-window stride for whole-map prediction (default: crop / 4).
     #[arg(long)]
     pub stride: Option<usize>,
     /// Spatial EMD with Euclidean ground distance (default Manhattan, exact).
     #[arg(long)]
     pub euclidean: bool,
-    #[arg(long, default_value = "flex")]
-    pub device: String,
 }
 
-struct Progress {
-    bar: std::cell::RefCell<Option<ProgressBar>>,
-}
-
-impl TrainObserver for Progress {
-    fn on_epoch_start(&self, epoch: usize, epochs: usize, steps: usize) {
-        *self.bar.borrow_mut() = Some(crate::progress_bar(
-            steps as u64,
-            &format!("epoch {}/{}", epoch + 1, epochs),
-        ));
-    }
-    fn on_step(&self, _step: usize, loss: f64, _lr: f64) {
-        if let Some(b) = self.bar.borrow().as_ref() {
-            b.set_message(format!("loss {loss:.5}"));
-            b.inc(1);
-        }
-    }
-    fn on_epoch_end(&self, _r: &EpochRecord, _improved: bool) {
-        if let Some(b) = self.bar.borrow_mut().take() {
-            b.finish_and_clear();
-        }
-    }
-}
-
-impl CrossvalObserver for Progress {
+impl CrossvalObserver for BarObserver {
     fn on_task(&self, fold: usize, folds: usize, test: &str, method: &str, resumed: bool) {
         if !resumed {
             println!("fold {}/{folds} test {test}: {method}", fold + 1);
@@ -127,7 +87,7 @@ fn list(s: &str) -> Vec<String> {
 
 pub fn run(cmd: EvalCommand) -> Result<()> {
     let EvalCommand::Crossval(a) = cmd;
-    let device = device_by_name(&a.device)?;
+    let device = device_by_name(&a.flags.device)?;
     let names = list_scenes(&a.data)?;
     let scenes: Vec<Scene> = names
         .iter()
@@ -135,7 +95,7 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
         .collect::<std::result::Result<_, _>>()?;
     let methods: Vec<Method> = list(&a.models)
         .iter()
-        .map(|m| Method::parse(m, a.mask_ratio))
+        .map(|m| Method::parse(m, a.flags.mask_ratio))
         .collect::<std::result::Result<_, _>>()?;
     if methods.is_empty() {
         bail!("--models lists no method");
@@ -146,45 +106,27 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
         None => scenes
             .iter()
             .filter(|s| s.target(a.target).is_some())
-            .filter(|s| s.meta.width >= a.crop_size && s.meta.height >= a.crop_size)
+            .filter(|s| s.meta.width >= a.flags.crop_size && s.meta.height >= a.flags.crop_size)
             .map(|s| s.meta.name.clone())
             .filter(|n| !exclude.contains(n))
             .collect(),
     };
-    let mut vit = Recipe::paper_vit();
-    let mut cnn = Recipe::paper_cnn();
-    if !a.paper {
-        for r in [&mut vit, &mut cnn] {
-            r.epochs = 12;
-            r.patience = 5;
-        }
-        vit.warmup_epochs = 2.0;
-        vit.base_lr = 1e-3;
-    }
-    if let Some(e) = a.epochs {
-        vit.epochs = e;
-        cnn.epochs = e;
-    }
+    let f = &a.flags;
     let cfg = CrossvalConfig {
         methods,
         target: a.target,
         folds,
         val_count: a.val,
-        seed: a.seed,
-        crop_size: a.crop_size,
-        patch: a.patch,
-        vit_recipe: vit,
-        cnn_recipe: cnn,
-        crops: CropSampler {
-            size: a.crop_size,
-            per_scene: a.crops_per_scene.unwrap_or(if a.paper { 300 } else { 24 }),
-            min_mass: 0.0,
-            seed: a.seed,
-        },
-        symmetries: Symmetry::parse_list(&a.symmetries)?,
-        val_crops_per_scene: a.val_crops,
-        target_scale: TargetScale::Max,
-        stride: a.stride.unwrap_or((a.crop_size / 4).max(1)),
+        seed: f.seed,
+        crop_size: f.crop_size,
+        patch: f.patch,
+        vit_recipe: f.recipe(ModelKind::Semapp2),
+        cnn_recipe: f.recipe(ModelKind::Semapp),
+        crops: f.sampler(),
+        symmetries: f.symmetries()?,
+        val_crops_per_scene: f.val_crops,
+        target_scale: f.target_scale()?,
+        stride: a.stride.unwrap_or((f.crop_size / 4).max(1)),
         ground: if a.euclidean {
             GroundDistanceName::Euclidean
         } else {
@@ -196,9 +138,7 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
             .to_string(),
     };
     let start = Instant::now();
-    let progress = Progress {
-        bar: std::cell::RefCell::new(None),
-    };
+    let progress = BarObserver::new();
     let report = run_crossval(&cfg, &scenes, &a.out, device, &progress)?;
     println!(
         "\n{}",

@@ -63,11 +63,20 @@ pub struct TrainArgs {
     /// Continue a stopped run from its last finished epoch.
     #[arg(long, conflicts_with_all = ["data", "out"])]
     pub resume: Option<PathBuf>,
+    #[command(flatten)]
+    pub flags: TrainingFlags,
+}
+
+/// Training settings shared by `train` and `eval crossval`.
+#[derive(Args, Clone)]
+pub struct TrainingFlags {
     /// The paper's full-size settings (for GPUs).
     #[arg(long)]
     pub paper: bool,
+    /// Maximum epochs (CPU default 12, --paper 100).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Crops per optimiser step (default 32).
     #[arg(long)]
     pub batch: Option<usize>,
     /// Windows per training scene (each gives one sample per symmetry).
@@ -91,18 +100,71 @@ pub struct TrainArgs {
     /// Base learning rate (absolute = base x batch / 256 for the ViTs).
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Warm-up epochs of the ViTs' learning rate (CPU default 2, --paper 20).
     #[arg(long)]
     pub warmup: Option<f64>,
+    /// Stop after this many epochs without a better validation loss (CPU 5, --paper 15; 0: never).
     #[arg(long)]
     pub patience: Option<usize>,
     /// Training targets: "max" (each map / its maximum) or "sum" (sums to 1, the paper's ViT).
     #[arg(long, default_value = "max")]
     pub target_scale: String,
+    /// Seed of the split, crops, initialisation, shuffling and masks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// flex (CPU), wgpu, cuda or auto.
     #[arg(long, default_value = "flex")]
     pub device: String,
+}
+
+impl TrainingFlags {
+    /// The recipe: CPU-sized unless `--paper`, then the explicit overrides.
+    pub fn recipe(&self, kind: ModelKind) -> Recipe {
+        let mut r = if self.paper {
+            Recipe::for_kind(kind)
+        } else {
+            Recipe::cpu_sized(kind)
+        };
+        if let Some(e) = self.epochs {
+            r.epochs = e;
+        }
+        if let Some(b) = self.batch {
+            r.batch_size = b;
+        }
+        if let Some(lr) = self.lr {
+            r.base_lr = lr;
+        }
+        if let Some(w) = self.warmup {
+            r.warmup_epochs = w;
+        }
+        if let Some(p) = self.patience {
+            r.patience = p;
+        }
+        r
+    }
+
+    pub fn sampler(&self) -> CropSampler {
+        CropSampler {
+            size: self.crop_size,
+            per_scene: self
+                .crops_per_scene
+                .unwrap_or(if self.paper { 300 } else { 24 }),
+            min_mass: 0.0,
+            seed: self.seed,
+        }
+    }
+
+    pub fn symmetries(&self) -> Result<Vec<Symmetry>> {
+        Ok(Symmetry::parse_list(&self.symmetries)?)
+    }
+
+    pub fn target_scale(&self) -> Result<TargetScale> {
+        match self.target_scale.as_str() {
+            "max" => Ok(TargetScale::Max),
+            "sum" => Ok(TargetScale::Sum),
+            other => bail!("--target-scale {other}: use max or sum"),
+        }
+    }
 }
 
 #[derive(Args)]
@@ -166,8 +228,16 @@ fn read_scenes(data: &Path) -> Result<Vec<Scene>> {
 }
 
 /// Prints one progress bar per epoch and a line per finished epoch.
-struct BarObserver {
+pub(crate) struct BarObserver {
     bar: std::cell::RefCell<Option<ProgressBar>>,
+}
+
+impl BarObserver {
+    pub(crate) fn new() -> Self {
+        Self {
+            bar: std::cell::RefCell::new(None),
+        }
+    }
 }
 
 impl TrainObserver for BarObserver {
@@ -198,10 +268,8 @@ impl TrainObserver for BarObserver {
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
-    let device = device_by_name(&args.device)?;
-    let observer = BarObserver {
-        bar: std::cell::RefCell::new(None),
-    };
+    let device = device_by_name(&args.flags.device)?;
+    let observer = BarObserver::new();
     if let Some(dir) = &args.resume {
         let trainer = Trainer::open(dir, device)?;
         let scenes = read_scenes(Path::new(&trainer.config.dataset))?;
@@ -229,7 +297,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
         .iter()
         .filter(|s| targets.iter().all(|&t| s.target(t).is_some()))
         .collect();
-    let fits = |s: &&Scene| s.meta.width >= args.crop_size && s.meta.height >= args.crop_size;
+    let fits =
+        |s: &&Scene| s.meta.width >= args.flags.crop_size && s.meta.height >= args.flags.crop_size;
     if let Some(t) = &args.test {
         if !scenes.iter().any(|s| &s.meta.name == t) {
             bail!("test scene {t} is not in {}", data.display());
@@ -243,7 +312,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             if !ok {
                 println!(
                     "skipping {}: {}x{} cells is smaller than a {} crop",
-                    s.meta.name, s.meta.width, s.meta.height, args.crop_size
+                    s.meta.name, s.meta.width, s.meta.height, args.flags.crop_size
                 );
             }
             ok
@@ -253,7 +322,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let val_scenes = match &args.val_scenes {
         Some(v) => list(v),
         None => {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.flags.seed);
             pool.shuffle(&mut rng);
             pool.iter().take(args.val).cloned().collect()
         }
@@ -274,7 +343,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         bail!(
             "no training scene left (scenes with {} ground truth that fit a {} crop)",
             args.target,
-            args.crop_size
+            args.flags.crop_size
         );
     }
     let in_channels = scenes[0].semantics.channels();
@@ -291,58 +360,22 @@ pub fn train(args: TrainArgs) -> Result<()> {
         &preset,
         in_channels,
         targets,
-        args.crop_size,
-        args.patch,
-        args.mask_ratio,
+        args.flags.crop_size,
+        args.flags.patch,
+        args.flags.mask_ratio,
     )?;
-    let mut recipe = Recipe::for_kind(kind);
-    if !args.paper {
-        // A few hundred steps instead of the paper's ~10^4: a larger rate for
-        // the ViTs (absolute 1.25e-4 at batch 32) so that they get somewhere.
-        recipe.epochs = 12;
-        recipe.patience = 5;
-        if kind != ModelKind::Semapp {
-            recipe.warmup_epochs = 2.0;
-            recipe.base_lr = 1e-3;
-        }
-    }
-    if let Some(e) = args.epochs {
-        recipe.epochs = e;
-    }
-    if let Some(b) = args.batch {
-        recipe.batch_size = b;
-    }
-    if let Some(lr) = args.lr {
-        recipe.base_lr = lr;
-    }
-    if let Some(w) = args.warmup {
-        recipe.warmup_epochs = w;
-    }
-    if let Some(p) = args.patience {
-        recipe.patience = p;
-    }
-    let target_scale = match args.target_scale.as_str() {
-        "max" => TargetScale::Max,
-        "sum" => TargetScale::Sum,
-        other => bail!("--target-scale {other}: use max or sum"),
-    };
+    let recipe = args.flags.recipe(kind);
+    let target_scale = args.flags.target_scale()?;
     let config = TrainConfig {
         model: spec,
         recipe,
-        crops: CropSampler {
-            size: args.crop_size,
-            per_scene: args
-                .crops_per_scene
-                .unwrap_or(if args.paper { 300 } else { 24 }),
-            min_mass: 0.0,
-            seed: args.seed,
-        },
-        symmetries: Symmetry::parse_list(&args.symmetries)?,
-        val_crops_per_scene: args.val_crops,
+        crops: args.flags.sampler(),
+        symmetries: args.flags.symmetries()?,
+        val_crops_per_scene: args.flags.val_crops,
         target_scale,
         train_scenes,
         val_scenes,
-        seed: args.seed,
+        seed: args.flags.seed,
         dataset: std::fs::canonicalize(data)
             .unwrap_or_else(|_| data.clone())
             .display()

@@ -193,3 +193,100 @@ fn bad_input_fails_clearly_and_leaves_nothing() {
     let o = semapp(&["crops", s(&ds), "--target", "speedy"]);
     assert!(text(&o).contains("unknown target"), "{}", text(&o));
 }
+
+#[test]
+fn train_predict_and_crossval_on_the_example_map() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = tmp.path().join("ds");
+    let ex = example_dir();
+    for name in ["left", "right"] {
+        let o = semapp(&[
+            "import",
+            "map",
+            "--map",
+            s(&ex.join("tiny_colors.png")),
+            "--classes",
+            "sdd13",
+            "--shades",
+            s(&ex.join("tiny_shades.png")),
+            "--metres-per-pixel",
+            "0.1",
+            "--tracks",
+            s(&ex.join("tracks.csv")),
+            "--name",
+            name,
+            "--out",
+            s(&ds),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+    }
+    let small = [
+        "--epochs",
+        "1",
+        "--crops-per-scene",
+        "2",
+        "--crop-size",
+        "32",
+        "--patch",
+        "8",
+        "--val-crops",
+        "1",
+    ];
+    let run = tmp.path().join("run");
+    let mut args = vec![
+        "train",
+        "--data",
+        s(&ds),
+        "--model",
+        "semapp2",
+        "--test",
+        "left",
+        "--val",
+        "0",
+        "--out",
+        s(&run),
+    ];
+    args.extend(small);
+    let o = semapp(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(run.join("best.bpk").is_file() && run.join("metrics.csv").is_file());
+    let pred = tmp.path().join("pred");
+    let o = semapp(&[
+        "predict",
+        "--run",
+        s(&run),
+        "--data",
+        s(&ds),
+        "--scene",
+        "left",
+        "--out",
+        s(&pred),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("spatial EMD"), "{}", text(&o));
+    assert!(pred.join("left_occupancy.npy").is_file());
+    let cv = tmp.path().join("cv");
+    let mut args = vec![
+        "eval",
+        "crossval",
+        "--data",
+        s(&ds),
+        "--models",
+        "semapp2,uniform,class-prior",
+        "--val",
+        "0",
+        "--out",
+        s(&cv),
+    ];
+    args.extend(small);
+    let o = semapp(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    let md = std::fs::read_to_string(cv.join("report.md")).unwrap();
+    assert!(
+        md.contains("| uniform | 2 |") && md.contains("| semapp2-tiny | 2 |"),
+        "{md}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cv.join("report.json")).unwrap()).unwrap();
+    assert_eq!(v["per_map"].as_array().unwrap().len(), 6);
+}

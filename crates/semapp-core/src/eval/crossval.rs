@@ -30,7 +30,8 @@ use crate::grid::Grid;
 use crate::metrics::{score, GroundDistance, MetricsError};
 use crate::models::{ModelKind, ModelSpec};
 use crate::train::{
-    Predictor, Recipe, TargetScale, TrainConfig, TrainError, TrainObserver, Trainer,
+    read_json, write_json, Predictor, Recipe, TargetScale, TrainConfig, TrainError, TrainObserver,
+    Trainer,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -181,29 +182,6 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CrossvalError + '_ {
         path: path.to_owned(),
         source,
     }
-}
-
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(v).map_err(|e| CrossvalError::Invalid {
-        path: path.to_owned(),
-        message: e.to_string(),
-    })?;
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(path))?;
-    std::fs::write(tmp.path(), text).map_err(io(path))?;
-    tmp.persist(path).map_err(|e| CrossvalError::Io {
-        path: path.to_owned(),
-        source: e.error,
-    })?;
-    Ok(())
-}
-
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(io(path))?;
-    serde_json::from_str(&text).map_err(|e| CrossvalError::Invalid {
-        path: path.to_owned(),
-        message: e.to_string(),
-    })
 }
 
 /// The split of one fold: the same for every method.
