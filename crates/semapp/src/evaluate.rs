@@ -18,9 +18,29 @@ use semapp_core::models::{device_by_name, ModelKind};
 pub enum EvalCommand {
     /// Leave-one-map-out cross-validation of networks and baselines.
     Crossval(CrossvalArgs),
+    /// The same cross-validation for several values of one setting, one table.
+    #[command(
+        after_help = "Settings: patch (8,16,32), crop-size (32,64,100 — must suit the model), \
+        mask-ratio (0,0.25,0.5,0.75), preset (tiny,small,...), data (datasets, e.g. the 9- and \
+        13-class imports: the class-set ablation).\n\nExample:\n  semapp eval ablation --data data/sdd13 \
+        --models mae-semapp2 --vary mask-ratio --values 0,0.25,0.5,0.75 --out results/ablation-mask"
+    )]
+    Ablation(AblationArgs),
 }
 
-#[derive(Args)]
+#[derive(Args, Clone)]
+pub struct AblationArgs {
+    #[command(flatten)]
+    pub base: CrossvalArgs,
+    /// The setting to vary: patch, crop-size, mask-ratio, preset or data.
+    #[arg(long)]
+    pub vary: String,
+    /// Its values, comma-separated.
+    #[arg(long)]
+    pub values: String,
+}
+
+#[derive(Args, Clone)]
 #[command(
     after_help = "Methods: semapp2[:preset], mae-semapp2[:preset], semapp[:preset], uniform, class-prior.\n\
     CPU-sized defaults as `semapp train` (12 epochs, 24 windows per map); --paper for the paper's sizes.\n\
@@ -86,7 +106,107 @@ fn list(s: &str) -> Vec<String> {
 }
 
 pub fn run(cmd: EvalCommand) -> Result<()> {
-    let EvalCommand::Crossval(a) = cmd;
+    match cmd {
+        EvalCommand::Crossval(a) => {
+            let start = Instant::now();
+            let report = crossval(&a)?;
+            println!(
+                "\n{}",
+                report
+                    .to_markdown()
+                    .lines()
+                    .take(4 + report.summary.len() + 3)
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            );
+            println!(
+                "done in {:.1} min; report in {}",
+                start.elapsed().as_secs_f64() / 60.0,
+                a.out.join("report.md").display()
+            );
+            Ok(())
+        }
+        EvalCommand::Ablation(a) => ablation(&a),
+    }
+}
+
+fn ablation(a: &AblationArgs) -> Result<()> {
+    let values = list(&a.values);
+    if values.is_empty() {
+        bail!("--values lists nothing");
+    }
+    let mut table = format!(
+        "# Ablation: {} ({})\n\nEach row is a full leave-one-map-out cross-validation; mean ± \
+         population std over its test maps. Lower is better.\n\n| {} | method | maps | KL(P‖Q) | \
+         KL(Q‖P) | paper EMD | spatial EMD (m) |\n| --- | --- | --- | --- | --- | --- | --- |\n",
+        a.vary, a.base.target, a.vary
+    );
+    let start = Instant::now();
+    for v in &values {
+        let mut c = a.base.clone();
+        let parse_err = |what: &str| anyhow::anyhow!("--values {v}: not a valid {what}");
+        match a.vary.as_str() {
+            "patch" => c.flags.patch = v.parse().map_err(|_| parse_err("patch size"))?,
+            "crop-size" => c.flags.crop_size = v.parse().map_err(|_| parse_err("crop size"))?,
+            "mask-ratio" => c.flags.mask_ratio = v.parse().map_err(|_| parse_err("mask ratio"))?,
+            "preset" => {
+                c.models = list(&c.models)
+                    .iter()
+                    .map(|m| match m.as_str() {
+                        "uniform" | "class-prior" => m.clone(),
+                        net => format!("{}:{v}", net.split(':').next().unwrap_or(net)),
+                    })
+                    .collect::<Vec<_>>()
+                    .join(",");
+            }
+            "data" => c.data = PathBuf::from(v),
+            other => bail!("--vary {other}: use patch, crop-size, mask-ratio, preset or data"),
+        }
+        let tag: String = v
+            .chars()
+            .map(|ch| {
+                if ch.is_ascii_alphanumeric() || ch == '.' {
+                    ch
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        c.out = a.base.out.join(format!("{}-{tag}", a.vary));
+        println!("== {} = {v}", a.vary);
+        let report = crossval(&c)?;
+        let pm = |s: &semapp_core::eval::stats::Summary| {
+            if s.n == 0 {
+                "-".to_string()
+            } else {
+                format!("{:.4} ± {:.4}", s.mean, s.std_population)
+            }
+        };
+        for s in &report.summary {
+            table.push_str(&format!(
+                "| {v} | {} | {} | {} | {} | {} | {} |\n",
+                s.method,
+                s.maps,
+                pm(&s.kl),
+                pm(&s.reverse_kl),
+                pm(&s.paper_emd),
+                pm(&s.spatial_emd_m)
+            ));
+        }
+    }
+    std::fs::create_dir_all(&a.base.out)?;
+    let path = a.base.out.join("ablation.md");
+    std::fs::write(&path, &table)?;
+    println!("{table}");
+    println!(
+        "done in {:.1} min; table in {}",
+        start.elapsed().as_secs_f64() / 60.0,
+        path.display()
+    );
+    Ok(())
+}
+
+fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::CrossvalReport> {
     let device = device_by_name(&a.flags.device)?;
     let names = list_scenes(&a.data)?;
     let scenes: Vec<Scene> = names
@@ -137,22 +257,6 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
             .display()
             .to_string(),
     };
-    let start = Instant::now();
     let progress = BarObserver::new();
-    let report = run_crossval(&cfg, &scenes, &a.out, device, &progress)?;
-    println!(
-        "\n{}",
-        report
-            .to_markdown()
-            .lines()
-            .take(4 + report.summary.len() + 3)
-            .collect::<Vec<_>>()
-            .join("\n")
-    );
-    println!(
-        "done in {:.1} min; report in {}",
-        start.elapsed().as_secs_f64() / 60.0,
-        a.out.join("report.md").display()
-    );
-    Ok(())
+    Ok(run_crossval(&cfg, &scenes, &a.out, device, &progress)?)
 }

@@ -289,4 +289,39 @@ fn train_predict_and_crossval_on_the_example_map() {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(cv.join("report.json")).unwrap()).unwrap();
     assert_eq!(v["per_map"].as_array().unwrap().len(), 6);
+    // An ablation: one cross-validation per patch size, one table.
+    let ab = tmp.path().join("ab");
+    let mut args = vec![
+        "eval",
+        "ablation",
+        "--data",
+        s(&ds),
+        "--models",
+        "semapp2,uniform",
+        "--val",
+        "0",
+        "--out",
+        s(&ab),
+        "--vary",
+        "patch",
+        "--values",
+        "8,16",
+    ];
+    args.extend([
+        "--epochs",
+        "1",
+        "--crops-per-scene",
+        "2",
+        "--crop-size",
+        "32",
+        "--val-crops",
+        "1",
+    ]);
+    let o = semapp(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    let table = std::fs::read_to_string(ab.join("ablation.md")).unwrap();
+    assert!(
+        table.contains("| 8 | semapp2-tiny | 2 |") && table.contains("| 16 | uniform | 2 |"),
+        "{table}"
+    );
 }
