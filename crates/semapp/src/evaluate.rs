@@ -61,7 +61,8 @@ pub struct CrossvalArgs {
     /// Output directory (reports, figures, per-fold runs); rerun with the same arguments to resume.
     #[arg(long)]
     pub out: PathBuf,
-    /// Test maps (default: every map with ground truth that fits a crop).
+    /// Test maps (default: every map with ground truth; maps smaller than a crop are
+    /// predicted zero-padded, and never used for training).
     #[arg(long)]
     pub folds: Option<String>,
     /// Leave these maps out as test maps (the paper never tested on gates0: --exclude-folds stanford_gates0).
@@ -226,7 +227,6 @@ fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::CrossvalRepor
         None => scenes
             .iter()
             .filter(|s| s.target(a.target).is_some())
-            .filter(|s| s.meta.width >= a.flags.crop_size && s.meta.height >= a.flags.crop_size)
             .map(|s| s.meta.name.clone())
             .filter(|n| !exclude.contains(n))
             .collect(),
