@@ -104,6 +104,12 @@ fn crossval_end_to_end_and_resume() {
             "{a:?} vs {b:?}"
         );
     }
+    // More folds may be added to a finished run; only the new one is computed.
+    let mut more = cfg.clone();
+    more.folds.push("d".into());
+    let extended = run_crossval(&more, &scenes, &part, Device::flex(), &Quiet).unwrap();
+    assert_eq!(extended.per_map.len(), 4 * 5);
+    assert_eq!(extended.per_map[..15], resumed.per_map[..]);
     // Another configuration in the same directory is refused.
     let mut other = cfg.clone();
     other.seed = 4;

@@ -226,16 +226,21 @@ pub fn run_crossval(
     std::fs::create_dir_all(out).map_err(io(out))?;
     let cfg_path = out.join("crossval.json");
     if cfg_path.exists() {
+        // Folds are independent: a rerun may add or drop test maps, but
+        // everything else must match the results already there.
         let old: CrossvalConfig = read_json(&cfg_path)?;
-        if &old != cfg {
+        let same_but_folds = CrossvalConfig {
+            folds: cfg.folds.clone(),
+            ..old
+        };
+        if &same_but_folds != cfg {
             return Err(CrossvalError::Setup(format!(
                 "{} holds a cross-validation with another configuration; use another --out",
                 out.display()
             )));
         }
-    } else {
-        write_json(&cfg_path, cfg)?;
     }
+    write_json(&cfg_path, cfg)?;
     let find = |n: &str| scenes.iter().find(|s| s.meta.name == n);
     for t in &cfg.folds {
         let s = find(t)
