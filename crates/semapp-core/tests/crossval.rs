@@ -104,7 +104,8 @@ fn crossval_end_to_end_and_resume() {
             "{a:?} vs {b:?}"
         );
     }
-    // More folds may be added to a finished run; only the new one is computed.
+    // More folds (or methods) may be added to a finished run; only the new
+    // pairs are computed.
     let mut more = cfg.clone();
     more.folds.push("d".into());
     let extended = run_crossval(&more, &scenes, &part, Device::flex(), &Quiet).unwrap();

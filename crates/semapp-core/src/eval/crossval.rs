@@ -226,14 +226,16 @@ pub fn run_crossval(
     std::fs::create_dir_all(out).map_err(io(out))?;
     let cfg_path = out.join("crossval.json");
     if cfg_path.exists() {
-        // Folds are independent: a rerun may add or drop test maps, but
-        // everything else must match the results already there.
+        // (fold, method) results are independent: a rerun may add or drop
+        // test maps and methods, but everything else must match the results
+        // already there.
         let old: CrossvalConfig = read_json(&cfg_path)?;
-        let same_but_folds = CrossvalConfig {
+        let same_otherwise = CrossvalConfig {
             folds: cfg.folds.clone(),
+            methods: cfg.methods.clone(),
             ..old
         };
-        if &same_but_folds != cfg {
+        if &same_otherwise != cfg {
             return Err(CrossvalError::Setup(format!(
                 "{} holds a cross-validation with another configuration; use another --out",
                 out.display()
