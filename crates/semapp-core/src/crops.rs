@@ -211,7 +211,7 @@ impl Default for CropSampler {
 
 /// A seed for one scene, derived from the sampler seed and the scene name so
 /// that adding or reordering scenes does not change the other scenes' crops.
-fn scene_seed(seed: u64, name: &str) -> u64 {
+pub(crate) fn scene_seed(seed: u64, name: &str) -> u64 {
     // FNV-1a: stable across platforms and Rust versions, unlike DefaultHasher.
     let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ seed;
     for b in name.bytes() {

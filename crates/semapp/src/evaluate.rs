@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 
-use crate::learn::BarObserver;
+use crate::learn::{list, BarObserver};
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::eval::crossval::{
     run_crossval, CrossvalConfig, CrossvalObserver, GroundDistanceName, Method,
@@ -99,13 +99,6 @@ impl CrossvalObserver for BarObserver {
     }
 }
 
-fn list(s: &str) -> Vec<String> {
-    s.split(',')
-        .map(|x| x.trim().to_owned())
-        .filter(|x| !x.is_empty())
-        .collect()
-}
-
 pub fn run(cmd: EvalCommand) -> Result<()> {
     match cmd {
         EvalCommand::Crossval(a) => {
@@ -176,23 +169,8 @@ fn ablation(a: &AblationArgs) -> Result<()> {
         c.out = a.base.out.join(format!("{}-{tag}", a.vary));
         println!("== {} = {v}", a.vary);
         let report = crossval(&c)?;
-        let pm = |s: &semapp_core::eval::stats::Summary| {
-            if s.n == 0 {
-                "-".to_string()
-            } else {
-                format!("{:.4} ± {:.4}", s.mean, s.std_population)
-            }
-        };
         for s in &report.summary {
-            table.push_str(&format!(
-                "| {v} | {} | {} | {} | {} | {} | {} |\n",
-                s.method,
-                s.maps,
-                pm(&s.kl),
-                pm(&s.reverse_kl),
-                pm(&s.paper_emd),
-                pm(&s.spatial_emd_m)
-            ));
+            table.push_str(&format!("| {v} | {} |\n", s.table_cells()));
         }
     }
     std::fs::create_dir_all(&a.base.out)?;

@@ -212,7 +212,8 @@ pub struct PredictArgs {
     pub px_per_cell: u32,
 }
 
-fn list(spec: &str) -> Vec<String> {
+/// A comma-separated list, trimmed, without empty items.
+pub(crate) fn list(spec: &str) -> Vec<String> {
     spec.split(',')
         .map(|s| s.trim().to_owned())
         .filter(|s| !s.is_empty())

@@ -248,10 +248,7 @@ fn labels(spec: &str) -> Vec<String> {
     if spec.eq_ignore_ascii_case("all") {
         return Vec::new();
     }
-    spec.split(',')
-        .map(|s| s.trim().to_owned())
-        .filter(|s| !s.is_empty())
-        .collect()
+    learn::list(spec)
 }
 
 pub(crate) fn progress_bar(len: u64, what: &str) -> ProgressBar {

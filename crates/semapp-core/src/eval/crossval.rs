@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use super::report::{CrossvalReport, MapResult, MetricRow};
 use super::{uniform_walkable_prior, ClassPrior, EvalError};
-use crate::crops::{sliding_windows, CropSampler, Symmetry};
+use crate::crops::{scene_seed, sliding_windows, CropSampler, Symmetry};
 use crate::dataset::{read_npy, write_npy, Scene, Target};
 use crate::export::{render_comparison, render_heatmap, render_semantics};
 use crate::grid::Grid;
@@ -198,21 +198,13 @@ pub fn fold_split(
         .map(|s| s.meta.name.clone())
         .collect();
     pool.sort();
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(test));
+    // scene_seed(0, name) is the plain FNV-1a hash of the name.
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ scene_seed(0, test));
     pool.shuffle(&mut rng);
     let val: Vec<String> = pool.iter().take(cfg.val_count).cloned().collect();
     let mut train: Vec<String> = pool.into_iter().skip(cfg.val_count).collect();
     train.sort();
     (train, val)
-}
-
-fn fnv(s: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in s.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
 }
 
 /// Runs (or resumes) the cross-validation and writes the report.

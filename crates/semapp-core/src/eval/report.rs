@@ -65,6 +65,29 @@ pub struct MethodSummary {
     pub spatial_emd_m: Summary,
 }
 
+impl MethodSummary {
+    /// `method | maps | KL | reverse KL | paper EMD | spatial EMD` as markdown
+    /// cells (mean ± population std), for every table that lists methods.
+    pub fn table_cells(&self) -> String {
+        let pm = |s: &Summary| {
+            if s.n == 0 {
+                "-".to_string()
+            } else {
+                format!("{:.4} ± {:.4}", s.mean, s.std_population)
+            }
+        };
+        format!(
+            "{} | {} | {} | {} | {} | {}",
+            self.method,
+            self.maps,
+            pm(&self.kl),
+            pm(&self.reverse_kl),
+            pm(&self.paper_emd),
+            pm(&self.spatial_emd_m)
+        )
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Pairwise {
     pub a: String,
@@ -146,13 +169,6 @@ impl CrossvalReport {
 
     /// The paper's layout: method x KL / reverse KL / EMD, then per-map tables.
     pub fn to_markdown(&self) -> String {
-        let pm = |s: &Summary| {
-            if s.n == 0 {
-                "-".to_string()
-            } else {
-                format!("{:.4} ± {:.4}", s.mean, s.std_population)
-            }
-        };
         let mut md = format!(
             "# Cross-validation: {} ({} test maps)\n\nMean ± population std over test maps \
              (sample std in report.json). Lower is better. Paper EMD: the paper's 8-bit value \
@@ -165,15 +181,7 @@ impl CrossvalReport {
         md.push_str("| method | maps | KL(P‖Q) | KL(Q‖P) | paper EMD | spatial EMD (m) |\n");
         md.push_str("| --- | --- | --- | --- | --- | --- |\n");
         for s in &self.summary {
-            md.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {} |\n",
-                s.method,
-                s.maps,
-                pm(&s.kl),
-                pm(&s.reverse_kl),
-                pm(&s.paper_emd),
-                pm(&s.spatial_emd_m)
-            ));
+            md.push_str(&format!("| {} |\n", s.table_cells()));
         }
         md.push_str(
             "\n## Pairwise (KL wins on the common maps; two-sided Wilcoxon signed-rank p)\n\n",
