@@ -317,9 +317,60 @@ pub fn resample_area_to(
     }
 }
 
+/// Connected components (flood fill) of the indices `0..n` for which
+/// `member` holds; `neighbours(i, push)` calls `push` with each neighbour of
+/// `i`. Components and their members come in first-seen index order.
+pub fn connected_components(
+    n: usize,
+    member: impl Fn(usize) -> bool,
+    mut neighbours: impl FnMut(usize, &mut dyn FnMut(usize)),
+) -> Vec<Vec<usize>> {
+    let mut seen = vec![false; n];
+    let mut out = Vec::new();
+    for start in 0..n {
+        if seen[start] || !member(start) {
+            continue;
+        }
+        seen[start] = true;
+        let mut comp = vec![start];
+        let mut k = 0;
+        while k < comp.len() {
+            let i = comp[k];
+            k += 1;
+            neighbours(i, &mut |j| {
+                if !seen[j] && member(j) {
+                    seen[j] = true;
+                    comp.push(j);
+                }
+            });
+        }
+        out.push(comp);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn components_of_a_row() {
+        // 1 1 0 1 on a line: two components, in index order.
+        let on = [true, true, false, true];
+        let comps = connected_components(
+            4,
+            |i| on[i],
+            |i, push| {
+                if i > 0 {
+                    push(i - 1);
+                }
+                if i + 1 < 4 {
+                    push(i + 1);
+                }
+            },
+        );
+        assert_eq!(comps, vec![vec![0, 1], vec![3]]);
+    }
 
     #[test]
     fn resample_halves_by_averaging_blocks() {

@@ -15,5 +15,6 @@ pub mod metrics;
 pub mod models;
 pub mod priors;
 pub mod semantics;
+pub mod sim;
 pub mod tracks;
 pub mod train;

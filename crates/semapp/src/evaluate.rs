@@ -185,7 +185,7 @@ fn ablation(a: &AblationArgs) -> Result<()> {
     Ok(())
 }
 
-fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::CrossvalReport> {
+pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::CrossvalReport> {
     let device = device_by_name(&a.flags.device)?;
     let names = list_scenes(&a.data)?;
     let scenes: Vec<Scene> = names

@@ -1,9 +1,11 @@
 //! `semapp`: learn priors of human motion from semantic maps.
 
+mod demo;
 mod evaluate;
 mod example;
 mod inspect;
 mod learn;
+mod simulate;
 
 use std::path::{Path, PathBuf};
 
@@ -55,6 +57,10 @@ enum Command {
     Eval(evaluate::EvalCommand),
     /// Run the whole data path on the built-in example scene.
     Example(example::ExampleArgs),
+    /// Generate synthetic cities with simulated pedestrians (maps + SDD annotations).
+    Sim(simulate::SimArgs),
+    /// Simulate cities, cross-validate semapp2, semapp and the baselines, write the report.
+    Demo(demo::DemoArgs),
 }
 
 #[derive(Subcommand)]
@@ -88,6 +94,13 @@ enum ImportCommand {
         /// Agent labels to keep (comma-separated; "all" keeps every agent).
         #[arg(long, default_value = "Pedestrian")]
         labels: String,
+        #[command(flatten)]
+        common: CommonImport,
+    },
+    /// A folder written by `semapp sim` (its sim.json lists the scenes).
+    #[command(after_help = "Example:\n  semapp import sim sim/cities --out data/sim")]
+    Sim {
+        sim_dir: PathBuf,
         #[command(flatten)]
         common: CommonImport,
     },
@@ -315,6 +328,12 @@ fn run_import(cmd: ImportCommand) -> Result<()> {
             .with_context(|| format!("importing SDD from {}", sdd_dir.display()))?;
             (scenes, common.out)
         }
+        ImportCommand::Sim { sim_dir, common } => {
+            let opts = common.options()?;
+            let scenes = semapp_core::sim::import_simulation(&sim_dir, &opts)
+                .with_context(|| format!("importing the simulation in {}", sim_dir.display()))?;
+            (scenes, common.out)
+        }
         ImportCommand::Map {
             map,
             classes,
@@ -414,5 +433,7 @@ fn main() -> Result<()> {
         Command::Predict(args) => learn::predict(args),
         Command::Eval(cmd) => evaluate::run(cmd),
         Command::Example(args) => example::run(args),
+        Command::Sim(args) => simulate::run(args),
+        Command::Demo(args) => demo::run(args),
     }
 }

@@ -325,3 +325,92 @@ fn train_predict_and_crossval_on_the_example_map() {
         "{table}"
     );
 }
+
+#[test]
+fn sim_writes_importable_scenes_and_rejects_bad_settings() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sim = tmp.path().join("sim");
+    let data = tmp.path().join("data");
+    let o = semapp(&[
+        "sim",
+        "--out",
+        s(&sim),
+        "--scenes",
+        "2",
+        "--size",
+        "30",
+        "--duration",
+        "60",
+        "--seed",
+        "4",
+        "--import",
+        s(&data),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    for scene in ["city-000", "city-001"] {
+        for f in [
+            "map.png",
+            "map_shades.png",
+            "labelmap.txt",
+            "annotations.txt",
+        ] {
+            assert!(sim.join(scene).join(f).is_file(), "{scene}/{f} missing");
+        }
+        assert!(data.join(scene).join("occupancy.npy").is_file());
+    }
+    // The same folder imports again through `import sim`, and a single scene
+    // through the generic map importer with the scale from estimated_scales.yaml.
+    let o = semapp(&["import", "sim", s(&sim), "--out", s(&tmp.path().join("d2"))]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("2 scene(s) (2 with ground truth)"),
+        "{}",
+        text(&o)
+    );
+    let scales = std::fs::read_to_string(sim.join("estimated_scales.yaml")).unwrap();
+    assert!(scales.contains("city-001:\n  video0:\n"), "{scales}");
+    let o = semapp(&[
+        "import",
+        "map",
+        "--map",
+        s(&sim.join("city-001/map.png")),
+        "--classes",
+        s(&sim.join("city-001/labelmap.txt")),
+        "--metres-per-pixel",
+        "0.1",
+        "--shades",
+        s(&sim.join("city-001/map_shades.png")),
+        "--sdd-annotations",
+        s(&sim.join("city-001/annotations.txt")),
+        "--sdd-metres-per-pixel",
+        "0.025",
+        "--name",
+        "one",
+        "--out",
+        s(&tmp.path().join("d3")),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+
+    for (args, needle) in [
+        (
+            vec!["--destinations", "border=1,cafe=2"],
+            "unknown place \"cafe\"",
+        ),
+        (vec!["--origins", "sitting=1"], "not origins"),
+        (vec!["--size", "5"], "at least 20 m"),
+        (vec!["--rate", "0"], "arrival rate"),
+    ] {
+        let out = tmp.path().join("bad");
+        let mut a = vec!["sim", "--out", s(&out), "--scenes", "1"];
+        a.extend(args);
+        let o = semapp(&a);
+        assert!(!o.status.success());
+        assert!(text(&o).contains(needle), "{needle}: {}", text(&o));
+        assert!(!out.exists(), "partial output left behind");
+    }
+    // A folder that is not a simulation is never replaced.
+    let o = semapp(&["sim", "--out", s(&data), "--scenes", "1", "--size", "20"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("not a simulation folder"), "{}", text(&o));
+    assert!(data.join("city-000/occupancy.npy").is_file());
+}
