@@ -66,6 +66,22 @@ pub enum TargetScale {
     /// Each map normalised to sum 1, as the paper trained its ViT: values
     /// of about 1e-4, which a sigmoid output reaches only with tiny gradients.
     Sum,
+    /// The square root of each map divided by its maximum; predictions are
+    /// squared back. MSE on square roots is the Hellinger distance, which
+    /// weighs the many small densities (where KL is lost) far more than MSE
+    /// on the densities themselves.
+    SqrtMax,
+}
+
+impl TargetScale {
+    /// Maps a network output back to the scale of [`TargetScale::Max`]
+    /// (distributions only; normalising to sum 1 happens after assembly).
+    fn unscale(self, v: f32) -> f32 {
+        match self {
+            TargetScale::SqrtMax => v * v,
+            _ => v,
+        }
+    }
 }
 
 /// The optimiser recipe.
@@ -214,6 +230,12 @@ pub fn scale_target(grid: &Grid, target: Target, scale: TargetScale) -> Grid {
         }
         TargetScale::Sum => {
             g.normalize_sum();
+        }
+        TargetScale::SqrtMax => {
+            let m = g.max();
+            if m > 0.0 {
+                g.data_mut().iter_mut().for_each(|v| *v = (*v / m).sqrt());
+            }
         }
     }
     g
@@ -635,6 +657,8 @@ pub struct Predictor {
     pub net: Network,
     /// Crop side the model was trained on.
     pub crop_size: usize,
+    /// How the training targets were scaled (predictions are mapped back).
+    pub target_scale: TargetScale,
     device: Device,
 }
 
@@ -655,6 +679,7 @@ impl Predictor {
             spec: config.model,
             net,
             crop_size: config.crops.size,
+            target_scale: config.target_scale,
             device,
         })
     }
@@ -699,7 +724,15 @@ impl Predictor {
                 .map(|w| padded.window(w.col, w.row, w.size, w.size))
                 .collect();
             let refs: Vec<&Layers> = crops.iter().collect();
-            for (w, p) in chunk.iter().zip(self.predict_crops(&refs, 0.0, 0)) {
+            for (w, mut p) in chunk.iter().zip(self.predict_crops(&refs, 0.0, 0)) {
+                for (i, &t) in self.spec.targets.iter().enumerate() {
+                    if t != Target::Speed {
+                        let scale = self.target_scale;
+                        p.channel_mut(i)
+                            .iter_mut()
+                            .for_each(|v| *v = scale.unscale(*v));
+                    }
+                }
                 asm.add(*w, &p)?;
             }
         }
@@ -722,5 +755,28 @@ impl Predictor {
             })
             .collect();
         Ok((grids, coverage))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn target_scales_by_hand_and_sqrt_round_trips() {
+        let g = Grid::from_vec(2, 2, vec![0.0, 0.1, 0.4, 0.5]).unwrap();
+        let max = scale_target(&g, Target::Occupancy, TargetScale::Max);
+        assert_eq!(max.data(), &[0.0, 0.2, 0.8, 1.0]);
+        let sum = scale_target(&g, Target::Occupancy, TargetScale::Sum);
+        assert!((sum.sum() - 1.0).abs() < 1e-6);
+        let sqrt = scale_target(&g, Target::Occupancy, TargetScale::SqrtMax);
+        assert!((sqrt.data()[1] - 0.2f32.sqrt()).abs() < 1e-6);
+        for (a, b) in sqrt.data().iter().zip(max.data()) {
+            assert!((TargetScale::SqrtMax.unscale(*a) - b).abs() < 1e-6);
+        }
+        // Speed keeps its own scale whatever the distribution scale.
+        let speed = Grid::from_vec(1, 1, vec![1.5]).unwrap();
+        let s = scale_target(&speed, Target::Speed, TargetScale::SqrtMax);
+        assert_eq!(s.data(), &[0.5]);
     }
 }

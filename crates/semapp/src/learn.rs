@@ -106,7 +106,8 @@ pub struct TrainingFlags {
     /// Stop after this many epochs without a better validation loss (CPU 5, --paper 15; 0: never).
     #[arg(long)]
     pub patience: Option<usize>,
-    /// Training targets: "max" (each map / its maximum) or "sum" (sums to 1, the paper's ViT).
+    /// Training targets: "max" (each map / its maximum), "sum" (sums to 1, the paper's ViT) or
+    /// "sqrt" (square root of max-scaled; predictions squared back: a Hellinger loss).
     #[arg(long, default_value = "max")]
     pub target_scale: String,
     /// Seed of the split, crops, initialisation, shuffling and masks.
@@ -162,7 +163,8 @@ impl TrainingFlags {
         match self.target_scale.as_str() {
             "max" => Ok(TargetScale::Max),
             "sum" => Ok(TargetScale::Sum),
-            other => bail!("--target-scale {other}: use max or sum"),
+            "sqrt" => Ok(TargetScale::SqrtMax),
+            other => bail!("--target-scale {other}: use max, sum or sqrt"),
         }
     }
 }
