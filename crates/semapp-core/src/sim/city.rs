@@ -327,17 +327,16 @@ fn paint_streets(cv: &mut Canvas, streets: &[Street]) {
 /// Zebra crossings continue each sidewalk across the other street, next to
 /// every junction (most arms), plus the odd mid-block crossing.
 fn paint_crossings(cv: &mut Canvas, streets: &[Street], rng: &mut ChaCha8Rng) {
-    let verticals: Vec<&Street> = streets.iter().filter(|s| s.vertical).collect();
-    let horizontals: Vec<&Street> = streets.iter().filter(|s| !s.vertical).collect();
-    let mut bands: Vec<(usize, bool, f64, f64)> = Vec::new(); // (street, along-y?, lo, hi)
-    let index_of = |s: &Street| {
-        streets
-            .iter()
-            .position(|t| std::ptr::eq(t, s))
-            .unwrap_or_default()
+    // (street index, band along y?, lo, hi)
+    let mut bands: Vec<(usize, bool, f64, f64)> = Vec::new();
+    let of_axis = |vertical: bool| {
+        (0..streets.len())
+            .filter(|&i| streets[i].vertical == vertical)
+            .collect::<Vec<_>>()
     };
-    for v in &verticals {
-        for hz in &horizontals {
+    for vi in of_axis(true) {
+        for hi in of_axis(false) {
+            let (v, hz) = (&streets[vi], &streets[hi]);
             let cx = v.centre(hz.base);
             let cy = hz.base;
             for sign in [-1.0, 1.0] {
@@ -347,14 +346,14 @@ fn paint_crossings(cv: &mut Canvas, streets: &[Street], rng: &mut ChaCha8Rng) {
                         cy + sign * (hz.road_edge() - 0.3),
                         cy + sign * (hz.outer_edge() + 0.3),
                     );
-                    bands.push((index_of(v), true, a.min(b), a.max(b)));
+                    bands.push((vi, true, a.min(b), a.max(b)));
                 }
                 if rng.random_bool(0.85) {
                     let (a, b) = (
                         cx + sign * (v.road_edge() - 0.3),
                         cx + sign * (v.outer_edge() + 0.3),
                     );
-                    bands.push((index_of(hz), false, a.min(b), a.max(b)));
+                    bands.push((hi, false, a.min(b), a.max(b)));
                 }
             }
         }

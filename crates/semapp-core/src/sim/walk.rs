@@ -667,12 +667,9 @@ fn advance(
             let leg = &p.legs[p.leg];
             p.vel = (0.0, 0.0);
             p.anchor = p.pos;
-            p.phase = if leg.dwell_s > 0.0 {
-                Phase::Dwelling {
-                    until: t + leg.dwell_s,
-                }
-            } else {
-                Phase::Dwelling { until: t }
+            // A zero dwell still ends the leg on the next step.
+            p.phase = Phase::Dwelling {
+                until: t + leg.dwell_s,
             };
             continue;
         }
