@@ -56,7 +56,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             size_m: 40.0,
             duration_s: 300.0,
             folds: "city-000,city-001",
-            epochs: "2",
+            epochs: "3",
             crops: "6",
         }
     } else {
@@ -65,7 +65,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             size_m: 64.0,
             duration_s: 400.0,
             folds: "city-000,city-001,city-002",
-            epochs: "3",
+            epochs: "6",
             crops: "12",
         }
     };
@@ -125,6 +125,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
         "8",
         "--crop-size",
         "32",
+        // Hellinger loss: clearly better than max-scaled MSE on these scenes (docs/sim.md).
+        "--target-scale",
+        "sqrt",
         "--device",
         &args.device,
     ])

@@ -30,7 +30,9 @@ use semapp_core::semantics::{ClassSet, ColourTolerance};
         Typical flow: `semapp import ...` turns maps and trajectories into a dataset \
         (one directory per scene, NumPy .npy grids at ~0.4 m per cell), `semapp inspect` \
         shows and renders it, `semapp crops` cuts training samples, `semapp score` compares \
-        a prediction with the ground truth. `semapp example` runs all of it on a built-in scene."
+        a prediction with the ground truth, `semapp train` / `predict` / `eval` learn and compare \
+        models, `semapp sim` makes synthetic cities. `semapp demo` runs all of it on built-in \
+        synthetic cities; `semapp example` the data path on one hand-made scene."
 )]
 struct Cli {
     #[command(subcommand)]
