@@ -15,10 +15,10 @@ use crate::evaluate::CrossvalArgs;
 
 #[derive(Args)]
 #[command(
-    after_help = "Full demo: 6 scenes of 64 m, 3 folds, about 10 minutes on 2 cores. \
-    --quick: 4 scenes of 40 m, 2 folds, about 2 minutes. Both train on 32x32-cell crops for a \
-    few epochs: enough to show the pipeline, not to reach the networks' best (see \
-    docs/sim.md for a longer run)."
+    after_help = "Full demo: 6 scenes of 64 m, 3 folds, 10-15 minutes on 2 cores (ViT 20 epochs, \
+    CNN 3). --quick: 4 scenes of 40 m, 2 folds, about 2 minutes (ViT 10 epochs, CNN 2). Both \
+    train on 32x32-cell crops with Hellinger targets: enough to show the pipeline, not to reach \
+    the networks' best (docs/results/sim-occupancy/ has a longer run)."
 )]
 pub struct DemoArgs {
     /// Output folder (simulation, dataset, cross-validation report).
@@ -45,6 +45,7 @@ struct Plan {
     duration_s: f64,
     folds: &'static str,
     epochs: &'static str,
+    cnn_epochs: &'static str,
     crops: &'static str,
 }
 
@@ -56,8 +57,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
             size_m: 40.0,
             duration_s: 300.0,
             folds: "city-000,city-001",
-            epochs: "3",
-            crops: "6",
+            epochs: "10",
+            cnn_epochs: "2",
+            crops: "12",
         }
     } else {
         Plan {
@@ -65,8 +67,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
             size_m: 64.0,
             duration_s: 400.0,
             folds: "city-000,city-001,city-002",
-            epochs: "6",
-            crops: "12",
+            epochs: "20",
+            cnn_epochs: "3",
+            crops: "20",
         }
     };
     let mut cfg = SimConfig {
@@ -117,6 +120,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
         "1",
         "--epochs",
         plan.epochs,
+        "--cnn-epochs",
+        plan.cnn_epochs,
         "--warmup",
         "1",
         "--crops-per-scene",

@@ -76,6 +76,10 @@ pub struct TrainingFlags {
     /// Maximum epochs (CPU default 12, --paper 100).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Maximum epochs of the CNN (semapp), if different: on a CPU one CNN-31
+    /// step costs about ten tiny-ViT steps.
+    #[arg(long)]
+    pub cnn_epochs: Option<usize>,
     /// Crops per optimiser step (default 32).
     #[arg(long)]
     pub batch: Option<usize>,
@@ -127,6 +131,9 @@ impl TrainingFlags {
             Recipe::cpu_sized(kind)
         };
         if let Some(e) = self.epochs {
+            r.epochs = e;
+        }
+        if let (ModelKind::Semapp, Some(e)) = (kind, self.cnn_epochs) {
             r.epochs = e;
         }
         if let Some(b) = self.batch {
