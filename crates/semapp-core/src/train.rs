@@ -301,7 +301,9 @@ impl ModuleVisitor for NoDecay {
     }
 }
 
-fn optimizer(net: &Network, spec: &ModelSpec, recipe: &Recipe) -> ModuleOptimizer {
+/// The optimiser of a run: Adam with L2 for the CNN, AdamW with MAE's
+/// no-decay group for the ViTs (public for benchmarks).
+pub fn optimizer(net: &Network, spec: &ModelSpec, recipe: &Recipe) -> ModuleOptimizer {
     match spec.kind {
         ModelKind::Semapp => AdamConfig::new()
             .with_beta_1(recipe.beta1 as f32)
@@ -639,6 +641,17 @@ pub struct Predictor {
 }
 
 impl Predictor {
+    /// A predictor for a network already in memory (e.g. freshly built, for
+    /// benchmarks); `net` should be on `device` and in validation mode.
+    pub fn new(spec: ModelSpec, net: Network, crop_size: usize, device: Device) -> Self {
+        Self {
+            spec,
+            net,
+            crop_size,
+            device,
+        }
+    }
+
     /// Loads the best (or, with `last`, the latest) weights of a run.
     pub fn load(run_dir: &Path, last: bool, device: Device) -> Result<Self> {
         let config: TrainConfig = read_json(&run_dir.join("config.json"))?;
