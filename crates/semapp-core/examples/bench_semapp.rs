@@ -1,24 +1,25 @@
 //! semapp's side of the PyTorch comparison (`bench/run.sh` runs both sides).
 //!
 //! ```sh
+//! cargo run --release -p semapp-core --example bench_semapp -- --work DIR --prepare
 //! cargo run --release -p semapp-core --example bench_semapp -- --work DIR [--rows a,b] [--quick]
-//! cargo run --release -p semapp-core --example bench_semapp -- --work DIR --export-parity
 //! ```
 //!
-//! Writes the shared inputs into `DIR` (a generated ~4 MB SDD annotations
-//! file, a 13 x 100 x 200 semantic map, the EMD grid pair) so that
-//! `bench/pytorch/bench_torch.py` times the very same problems, and prints
-//! one JSON object with the median (after a warm-up) of each row. Rows:
-//! training steps (forward, loss, backward, optimiser) of semapp2 tiny and
-//! small and CNN-31 at batch 32 of 13 x 64 x 64 on flex + autodiff;
-//! inference of a batch of 32 on plain flex (no autodiff); whole-map
-//! `predict_map` of the 100 x 200 map with semapp2 tiny; the exact
-//! Manhattan spatial EMD between that prediction and the ground truth;
-//! the ground truth (parse + `build_priors`) of the annotations file.
+//! `--prepare` writes the shared inputs into `DIR`: a generated ~4 MB SDD
+//! annotations file, a 13 x 100 x 200 semantic map, the EMD grid pair
+//! (ground-truth occupancy of the annotations, semapp2-tiny prediction of
+//! the map), and for `bench/pytorch/parity.py` a seeded semapp2-tiny and
+//! CNN-31 (every tensor under its burn path, an input batch and the output
+//! in validation mode) as `.npy` files under `DIR/parity/<model>/`.
+//! `bench/pytorch/bench_torch.py` then times the very same problems.
 //!
-//! `--export-parity` writes a seeded semapp2-tiny and CNN-31 (weights, an
-//! input batch and the output in validation mode) as `.npy` files under
-//! `DIR/parity/<model>/` for `bench/pytorch/parity.py`.
+//! Without `--prepare` it prints one JSON object with the median (after a
+//! warm-up) of each row: training steps (forward, loss, backward,
+//! optimiser as in `train`) of semapp2 tiny and small and CNN-31 at batch 32
+//! of 13 x 64 x 64 on flex + autodiff; inference of a batch of 32 on plain
+//! flex (no autodiff); whole-map `predict_map` of the 100 x 200 map with
+//! semapp2 tiny; the exact Manhattan spatial EMD of the grid pair; the
+//! ground truth (parse + `build_priors`) of the annotations file.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -30,7 +31,7 @@ use burn::prelude::*;
 use burn::store::ModuleSnapshot;
 use burn::tensor::Distribution;
 use semapp_core::crops::sliding_windows;
-use semapp_core::dataset::{write_npy, Target};
+use semapp_core::dataset::{read_npy, write_npy, Target};
 use semapp_core::grid::{Grid, Layers};
 use semapp_core::metrics::{spatial_emd, GroundDistance};
 use semapp_core::models::{ModelKind, ModelSpec, Network};
@@ -53,7 +54,7 @@ struct Args {
     work: PathBuf,
     rows: Option<Vec<String>>,
     quick: bool,
-    export_parity: bool,
+    prepare: bool,
     threads: usize,
 }
 
@@ -62,7 +63,7 @@ fn parse_args() -> Args {
         work: std::env::temp_dir().join("semapp-bench"),
         rows: None,
         quick: false,
-        export_parity: false,
+        prepare: false,
         threads: 2,
     };
     let mut it = std::env::args().skip(1);
@@ -79,7 +80,7 @@ fn parse_args() -> Args {
                 )
             }
             "--quick" => a.quick = true,
-            "--export-parity" => a.export_parity = true,
+            "--prepare" => a.prepare = true,
             "--threads" => a.threads = it.next().and_then(|s| s.parse().ok()).expect("N"),
             other => panic!("unknown argument {other}"),
         }
@@ -360,6 +361,11 @@ fn write_grid(path: &Path, g: &Grid) {
     write_npy(path, &[g.height() as u64, g.width() as u64], g.data()).expect("npy");
 }
 
+fn read_grid(path: &Path) -> Grid {
+    let (shape, data) = read_npy(path).expect("run with --prepare first");
+    Grid::from_vec(shape[1], shape[0], data).expect("grid shape")
+}
+
 /// Writes every tensor of `net` (burn paths, f32) plus input and output.
 fn export_parity(dir: &Path, kind: ModelKind, preset: &str) -> Value {
     std::fs::create_dir_all(dir).expect("mkdir");
@@ -449,7 +455,29 @@ fn main() {
         .build_global()
         .expect("thread pool");
     std::fs::create_dir_all(&args.work).expect("work dir");
-    if args.export_parity {
+    let want = |id: &str| args.rows.as_ref().is_none_or(|r| r.iter().any(|x| x == id));
+    // (warm-up, timed runs): fewer for the slow rows, fewer still with --quick.
+    let reps = |fast: usize, slow: bool| -> (usize, usize) {
+        match (args.quick, slow) {
+            (true, _) => (1, 2),
+            (false, true) => (1, 3),
+            (false, false) => (2, fast),
+        }
+    };
+    let annotations = args.work.join("annotations.txt");
+    let map = semantic_map();
+    if args.prepare {
+        write_annotations(&annotations, ANNOTATION_BYTES);
+        write_npy(
+            &args.work.join("semantic_map.npy"),
+            &[CHANNELS as u64, MAP_H as u64, MAP_W as u64],
+            map.data(),
+        )
+        .expect("npy");
+        let (_, occ) = gt_row(&annotations, 0, 1);
+        write_grid(&args.work.join("gt_occupancy.npy"), &occ);
+        let (_, pred) = predict_row(&map, 0, 1);
+        write_grid(&args.work.join("pred_occupancy.npy"), &pred);
         let a = export_parity(
             &args.work.join("parity/semapp2_tiny"),
             ModelKind::Semapp2,
@@ -460,71 +488,50 @@ fn main() {
             ModelKind::Semapp,
             "cnn31",
         );
-        println!("{}", json!({ "exported": [a, b] }));
+        println!(
+            "{}",
+            json!({ "prepared": args.work, "parity": [a["kind"], b["kind"]] })
+        );
         return;
     }
-    let want = |id: &str| args.rows.as_ref().is_none_or(|r| r.iter().any(|x| x == id));
-    // (warm-up, timed runs): fewer for the slow rows, fewer still with --quick.
-    let reps = |fast: usize, slow: bool| -> (usize, usize) {
-        match (args.quick, slow) {
-            (true, _) => (1, 2),
-            (false, true) => (1, 3),
-            (false, false) => (2, fast),
-        }
-    };
     let mut rows = Vec::new();
     let mut log = |v: Value| {
         eprintln!("{v}");
         rows.push(v);
     };
-    let annotations = args.work.join("annotations.txt");
-    if !annotations.exists() {
-        write_annotations(&annotations, ANNOTATION_BYTES);
+    for (kind, preset, fast, slow) in [
+        (ModelKind::Semapp2, "tiny", 7, false),
+        (ModelKind::Semapp2, "small", 3, true),
+        (ModelKind::Semapp, "cnn31", 3, true),
+    ] {
+        if want(&format!("train_{kind}_{preset}")) {
+            let (w, r) = reps(fast, slow);
+            log(train_row(kind, preset, w, r));
+        }
     }
-    let map = semantic_map();
-    write_npy(
-        &args.work.join("semantic_map.npy"),
-        &[CHANNELS as u64, MAP_H as u64, MAP_W as u64],
-        map.data(),
-    )
-    .expect("npy");
-    if want("train_semapp2_tiny") {
-        let (w, r) = reps(7, false);
-        log(train_row(ModelKind::Semapp2, "tiny", w, r));
+    for (kind, preset, fast, slow) in [
+        (ModelKind::Semapp2, "tiny", 9, false),
+        (ModelKind::Semapp2, "small", 5, false),
+        (ModelKind::Semapp, "cnn31", 3, true),
+    ] {
+        if want(&format!("infer_{kind}_{preset}")) {
+            let (w, r) = reps(fast, slow);
+            log(infer_row(kind, preset, w, r));
+        }
     }
-    if want("train_semapp2_small") {
-        let (w, r) = reps(3, true);
-        log(train_row(ModelKind::Semapp2, "small", w, r));
-    }
-    if want("train_semapp_cnn31") {
-        let (w, r) = reps(3, true);
-        log(train_row(ModelKind::Semapp, "cnn31", w, r));
-    }
-    if want("infer_semapp2_tiny") {
-        let (w, r) = reps(9, false);
-        log(infer_row(ModelKind::Semapp2, "tiny", w, r));
-    }
-    if want("infer_semapp2_small") {
-        let (w, r) = reps(5, false);
-        log(infer_row(ModelKind::Semapp2, "small", w, r));
-    }
-    if want("infer_semapp_cnn31") {
-        let (w, r) = reps(3, true);
-        log(infer_row(ModelKind::Semapp, "cnn31", w, r));
-    }
-    let (gt, occ) = gt_row(&annotations, reps(9, false).0, reps(9, false).1);
-    write_grid(&args.work.join("gt_occupancy.npy"), &occ);
     if want("ground_truth") {
-        log(gt);
+        let (w, r) = reps(9, false);
+        log(gt_row(&annotations, w, r).0);
     }
-    let (pr, pred) = predict_row(&map, reps(9, false).0, reps(9, false).1);
-    write_grid(&args.work.join("pred_occupancy.npy"), &pred);
     if want("predict_map_semapp2_tiny") {
-        log(pr);
+        let (w, r) = reps(9, false);
+        log(predict_row(&map, w, r).0);
     }
     if want("spatial_emd") {
         let (w, r) = reps(7, false);
-        log(emd_row(&occ, &pred, w, r));
+        let p = read_grid(&args.work.join("gt_occupancy.npy"));
+        let q = read_grid(&args.work.join("pred_occupancy.npy"));
+        log(emd_row(&p, &q, w, r));
     }
     let out = json!({
         "side": "semapp",

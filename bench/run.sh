@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# semapp vs PyTorch, side by side: the one command of docs/performance.md.
+#
+#   bench/run.sh [--quick] [--rows id1,id2]
+#
+# Creates bench/.venv (PyTorch, numpy, POT, pandas from PyPI; first run only),
+# builds the release benchmark, writes the shared inputs into a temporary
+# directory, checks numerical parity of the two implementations, then runs
+# every row on both sides, alternating (semapp, PyTorch, next row ...) so that
+# both see the same machine load, and prints the table. Results:
+# bench/results/latest.{json,md}.
+#
+# Environment: BENCH_THREADS (default 2) threads on both sides;
+# OMP_WAIT_POLICY (default PASSIVE: PyTorch's OpenMP workers otherwise spin
+# and lose 3-5x when another process shares the cores; set ACTIVE on an idle
+# machine to compare with PyTorch's default).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+QUICK=""
+ROWS="train_semapp2_tiny,infer_semapp2_tiny,predict_map_semapp2_tiny,spatial_emd,ground_truth,train_semapp2_small,infer_semapp2_small,train_semapp_cnn31,infer_semapp_cnn31"
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --quick) QUICK="--quick" ;;
+        --rows) ROWS="$2"; shift ;;
+        *) echo "usage: bench/run.sh [--quick] [--rows a,b]" >&2; exit 2 ;;
+    esac
+    shift
+done
+
+THREADS="${BENCH_THREADS:-2}"
+export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
+export RAYON_NUM_THREADS="$THREADS" OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
+
+VENV=bench/.venv
+PY="$VENV/bin/python"
+if [ ! -x "$PY" ]; then
+    echo "== creating $VENV (PyTorch from PyPI: several GB, first run only)"
+    python3 -m venv "$VENV"
+fi
+if ! "$PY" -c "import torch, numpy, ot, pandas" 2>/dev/null; then
+    "$VENV/bin/pip" install -q -r bench/pytorch/requirements.txt
+fi
+
+echo "== building the release benchmark"
+cargo build --release -q -p semapp-core --example bench_semapp
+BIN=target/release/examples/bench_semapp
+
+WORK="$(mktemp -d -t semapp-bench.XXXXXX)"
+trap 'rm -rf "$WORK"' EXIT
+
+echo "== preparing shared inputs in $WORK"
+"$BIN" --work "$WORK" --threads "$THREADS" --prepare >/dev/null
+
+echo "== parity (same weights, same input)"
+(cd bench/pytorch && "../../$PY" parity.py "$WORK/parity" --json "$WORK/parity.json")
+
+load() { cut -d' ' -f1-3 /proc/loadavg; }
+flags="$(grep -m1 '^flags' /proc/cpuinfo | grep -o -w -E 'avx2|fma|avx512f' | sort -u | tr '\n' ' ' | sed 's/ $//')"
+cat >"$WORK/meta.json" <<EOF
+{"date": "$(date -u +%Y-%m-%dT%H:%MZ)",
+ "cpu": "$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //')",
+ "cores": $(nproc), "flags": "$flags", "omp_wait_policy": "$OMP_WAIT_POLICY",
+ "load_before": "$(load)", "command": "bench/run.sh $QUICK --rows $ROWS"}
+EOF
+
+for row in ${ROWS//,/ }; do
+    echo "== $row"
+    "$BIN" --work "$WORK" --threads "$THREADS" --rows "$row" $QUICK >"$WORK/semapp_$row.json"
+    (cd bench/pytorch && "../../$PY" bench_torch.py --work "$WORK" --threads "$THREADS" --rows "$row" $QUICK) >"$WORK/torch_$row.json"
+done
+
+"$PY" - "$WORK/meta.json" "$(load)" <<'EOF'
+import json, sys
+m = json.load(open(sys.argv[1])); m["load_after"] = sys.argv[2]
+json.dump(m, open(sys.argv[1], "w"))
+EOF
+
+echo
+"$PY" bench/report.py "$WORK" bench/results
