@@ -14,7 +14,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::{gelu, sigmoid};
-use burn::tensor::module::attention;
+use burn::tensor::module::{attention, linear};
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Distribution, Int};
 use rand::{Rng, SeedableRng};
@@ -248,15 +248,22 @@ impl SelfAttention {
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, n, d] = x.dims();
         let hd = d / self.heads;
-        // [B, N, 3, H, hd] -> [3, B, H, N, hd]
-        let qkv = self
-            .qkv
-            .forward(x)
-            .reshape([b, n, 3, self.heads, hd])
-            .permute([2, 0, 3, 1, 4]);
-        let q = qkv.clone().narrow(0, 0, 1).reshape([b, self.heads, n, hd]);
-        let k = qkv.clone().narrow(0, 1, 1).reshape([b, self.heads, n, hd]);
-        let v = qkv.narrow(0, 2, 1).reshape([b, self.heads, n, hd]);
+        // q, k and v each from their third of the fused qkv weight (the
+        // same products as one [d, 3d] projection split afterwards): slicing
+        // the small weight instead of the [B, N, 3d] activation keeps the
+        // backward pass from materialising three zero-padded copies of it.
+        let w = self.qkv.weight.val();
+        let bias = self.qkv.bias.as_ref().map(|p| p.val());
+        let project = |i: usize| {
+            linear(
+                x.clone(),
+                w.clone().narrow(1, i * d, d),
+                bias.clone().map(|t| t.narrow(0, i * d, d)),
+            )
+            .reshape([b, n, self.heads, hd])
+            .swap_dims(1, 2)
+        };
+        let (q, k, v) = (project(0), project(1), project(2));
         let out = attention(q, k, v, None, None, AttentionModuleOptions::default());
         self.proj.forward(out.swap_dims(1, 2).reshape([b, n, d]))
     }
