@@ -233,7 +233,7 @@ fn write_annotations(path: &Path, bytes: usize) {
         let (mut x, mut y) = (rng.unit() * wpx, rng.unit() * hpx);
         let speed = 0.8 + 0.8 * rng.unit(); // px per frame (1.0-2.0 m/s)
         let mut heading = rng.unit() * std::f64::consts::TAU;
-        let start = (rng.next() % 9000) as u64;
+        let start = rng.next() % 9000;
         let frames = 300 + rng.next() % 1200;
         let mut pause = 0u64;
         for f in 0..frames {
