@@ -71,7 +71,8 @@ def main():
         "| --- | ---: | ---: | ---: |",
     ]
     for e in table:
-        ratio = f"{e['ratio']:.2f}" if e["ratio"] is not None else "n/a"
+        r = e["ratio"]
+        ratio = "n/a" if r is None else f"{r:.2f}" if r >= 0.1 else f"{r:.4f}"
         lines.append(f"| {e['label']} | {fmt_time(e['pytorch'])} | {fmt_time(e['semapp'])} | {ratio} |")
     lines.append("")
     lines.append("Ratio < 1: semapp is faster. Medians after warm-up; every run's time is in latest.json.")
