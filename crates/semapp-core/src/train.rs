@@ -666,12 +666,14 @@ pub struct Predictor {
 
 impl Predictor {
     /// A predictor for a network already in memory (e.g. freshly built, for
-    /// benchmarks); `net` should be on `device` and in validation mode.
+    /// benchmarks); `net` should be on `device` and in validation mode, its
+    /// outputs on the default (max) target scale.
     pub fn new(spec: ModelSpec, net: Network, crop_size: usize, device: Device) -> Self {
         Self {
             spec,
             net,
             crop_size,
+            target_scale: TargetScale::Max,
             device,
         }
     }
