@@ -331,9 +331,7 @@ fn run_import(cmd: ImportCommand) -> Result<()> {
             (scenes, common.out)
         }
         ImportCommand::Sim { sim_dir, common } => {
-            let opts = common.options()?;
-            let scenes = semapp_core::sim::import_simulation(&sim_dir, &opts)
-                .with_context(|| format!("importing the simulation in {}", sim_dir.display()))?;
+            let scenes = simulate::import_scenes(&sim_dir, &common.options()?)?;
             (scenes, common.out)
         }
         ImportCommand::Map {

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
+use semapp_core::dataset::Scene;
 use semapp_core::import::ImportOptions;
 use semapp_core::sim::{
     import_simulation, write_simulation, PlaceWeights, SimConfig, SimManifest, SimScene,
@@ -116,10 +117,15 @@ pub fn simulate(cfg: &SimConfig, out: &Path) -> Result<SimManifest> {
     Ok(manifest)
 }
 
+/// Reads the scenes of a simulation folder through the map importer.
+pub fn import_scenes(dir: &Path, opts: &ImportOptions) -> Result<Vec<Scene>> {
+    import_simulation(dir, opts)
+        .with_context(|| format!("importing the simulation in {}", dir.display()))
+}
+
 /// Imports a simulation folder into a dataset.
 pub fn import(dir: &Path, dataset: &Path, opts: &ImportOptions) -> Result<usize> {
-    let scenes = import_simulation(dir, opts)
-        .with_context(|| format!("importing the simulation in {}", dir.display()))?;
+    let scenes = import_scenes(dir, opts)?;
     crate::write_dataset(dataset, &scenes)?;
     Ok(scenes.len())
 }

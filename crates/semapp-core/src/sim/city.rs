@@ -699,6 +699,17 @@ fn tree(cv: &mut Canvas, mask: &[bool], x: f64, y: f64, r: f64, on: Surface) {
     }
 }
 
+/// A tree only where a disc `margin` wider than its crown is all `on` (and in the block).
+fn tree_if_clear(cv: &mut Canvas, mask: &[bool], x: f64, y: f64, r: f64, margin: f64, on: Surface) {
+    let clear = cv
+        .disc(x, y, r + margin)
+        .iter()
+        .all(|&i| mask[i] && cv.surface[i] == Some(on));
+    if clear {
+        tree(cv, mask, x, y, r, on);
+    }
+}
+
 /// Park: grass, footpaths from the street to a meeting point (sometimes a
 /// ring around it), benches beside the paths, trees with shade.
 fn park(cv: &mut Canvas, b: &Block, rng: &mut ChaCha8Rng) {
@@ -751,13 +762,7 @@ fn park(cv: &mut Canvas, b: &Block, rng: &mut ChaCha8Rng) {
         let k = rng.random_range(0..b.pixels.len());
         let (x, y) = cv.centre_m(b.pixels[k]);
         let r = uniform(rng, 1.2, 2.6);
-        let clear = cv
-            .disc(x, y, r + 0.6)
-            .iter()
-            .all(|&i| mask[i] && cv.surface[i] == Some(Surface::Grass));
-        if clear {
-            tree(cv, &mask, x, y, r, Surface::Grass);
-        }
+        tree_if_clear(cv, &mask, x, y, r, 0.6, Surface::Grass);
     }
 }
 
@@ -815,13 +820,7 @@ fn plaza(cv: &mut Canvas, b: &Block, rng: &mut ChaCha8Rng) {
         if b.edge[k] > 2.5 {
             let (x, y) = cv.centre_m(b.pixels[k]);
             let r = uniform(rng, 0.8, 1.4);
-            let clear = cv
-                .disc(x, y, r + 0.8)
-                .iter()
-                .all(|&i| mask[i] && cv.surface[i] == Some(Surface::PedestrianRoad));
-            if clear {
-                tree(cv, &mask, x, y, r, Surface::PedestrianRoad);
-            }
+            tree_if_clear(cv, &mask, x, y, r, 0.8, Surface::PedestrianRoad);
         }
     }
     if rng.random_bool(0.65) {

@@ -489,10 +489,10 @@ pub fn simulate_pedestrians(
 
     // Picks a destination reachable from `from` (and at least 8 m away).
     let choose = |rng: &mut ChaCha8Rng, from: usize, exclude: usize, w: [f64; 3]| {
+        let avail: Vec<f64> = (0..3)
+            .map(|k| if lists[k].is_empty() { 0.0 } else { w[k] })
+            .collect();
         for _ in 0..40 {
-            let avail: Vec<f64> = (0..3)
-                .map(|k| if lists[k].is_empty() { 0.0 } else { w[k] })
-                .collect();
             let k = pick_weighted(rng, &avail)?;
             let p = lists[k][rng.random_range(0..lists[k].len())];
             if p != exclude && fields[p][from].is_finite() && fields[p][from] > 8.0 {
