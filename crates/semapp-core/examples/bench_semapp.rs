@@ -449,6 +449,8 @@ fn cpu_model() -> String {
 }
 
 fn main() {
+    // As the CLI does (`SEMAPP_MALLOC=default` measures without it).
+    let tuned = semapp_core::runtime::keep_freed_memory();
     let args = parse_args();
     rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads)
@@ -538,6 +540,7 @@ fn main() {
         "backend": "burn 0.22.1 flex",
         "cpu": cpu_model(),
         "threads": rayon::current_num_threads(),
+        "keep_freed_memory": tuned,
         "rows": rows,
     });
     println!("{out}");

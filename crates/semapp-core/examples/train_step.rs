@@ -22,6 +22,11 @@ fn main() {
         }
         .into()
     });
+    // As the CLI does; `SEMAPP_MALLOC=default` measures without it.
+    eprintln!(
+        "keep_freed_memory: {}",
+        semapp_core::runtime::keep_freed_memory()
+    );
     let device = Device::flex().autodiff();
     let spec =
         ModelSpec::new(kind, &preset, 13, vec![Target::Occupancy], 64, 8, 0.0).expect("spec");

@@ -14,6 +14,7 @@ pub mod import;
 pub mod metrics;
 pub mod models;
 pub mod priors;
+pub mod runtime;
 pub mod semantics;
 pub mod sim;
 pub mod tracks;

@@ -423,6 +423,9 @@ fn run_crops(args: CropsArgs) -> Result<()> {
 }
 
 fn main() -> Result<()> {
+    // Before any thread allocates: reuse freed tensor buffers instead of
+    // mapping fresh pages for each (docs/performance.md).
+    semapp_core::runtime::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Import(cmd) => run_import(*cmd),
