@@ -11,6 +11,10 @@ use semapp_core::eval::crossval::{
 };
 use semapp_core::train::{Recipe, TargetScale, TrainObserver};
 
+/// Training seeds burn's process-wide random generator: tests that train
+/// must not run at the same time, or they draw from each other's streams.
+static RNG_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 struct Quiet;
 impl TrainObserver for Quiet {}
 impl CrossvalObserver for Quiet {}
@@ -57,6 +61,7 @@ fn config() -> CrossvalConfig {
 
 #[test]
 fn crossval_end_to_end_and_resume() {
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let scenes = vec![
         stripes("a", 0),
         stripes("b", 3),
@@ -82,7 +87,8 @@ fn crossval_end_to_end_and_resume() {
         .iter()
         .find(|s| s.method == "class-prior")
         .unwrap();
-    assert!(cp.kl.mean.abs() < 1e-6, "{:?}", cp.kl);
+    let kl = cp.get("kl").unwrap();
+    assert!(kl.mean.abs() < 1e-6, "{kl:?}");
     let md = std::fs::read_to_string(tmp.path().join("whole/report.md")).unwrap();
     assert!(md.contains("| class-prior | 3 |"), "{md}");
     assert!(tmp
@@ -99,8 +105,9 @@ fn crossval_end_to_end_and_resume() {
     let resumed = run_crossval(&cfg, &scenes, &part, Device::flex(), &Quiet).unwrap();
     for (a, b) in whole.per_map.iter().zip(&resumed.per_map) {
         assert_eq!((&a.test, &a.method), (&b.test, &b.method));
+        let (ka, kb) = (a.metrics.get("kl").unwrap(), b.metrics.get("kl").unwrap());
         assert!(
-            (a.metrics.kl - b.metrics.kl).abs() <= 1e-5 * a.metrics.kl.abs().max(1e-3),
+            (ka - kb).abs() <= 1e-5 * ka.abs().max(1e-3),
             "{a:?} vs {b:?}"
         );
     }
@@ -111,8 +118,89 @@ fn crossval_end_to_end_and_resume() {
     let extended = run_crossval(&more, &scenes, &part, Device::flex(), &Quiet).unwrap();
     assert_eq!(extended.per_map.len(), 4 * 5);
     assert_eq!(extended.per_map[..15], resumed.per_map[..]);
-    // Another configuration in the same directory is refused.
+    // Another configuration in the same directory is refused, and so is
+    // another recipe for a family that already has results ...
     let mut other = cfg.clone();
     other.seed = 4;
     assert!(run_crossval(&other, &scenes, &part, Device::flex(), &Quiet).is_err());
+    let mut longer = more.clone();
+    longer.vit_recipe.epochs = 3;
+    assert!(run_crossval(&longer, &scenes, &part, Device::flex(), &Quiet).is_err());
+}
+
+#[test]
+fn a_family_without_results_may_get_its_own_recipe() {
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = config();
+    cfg.folds = vec!["a".into()];
+    let cnn = Method::parse("semapp", 0.0).unwrap();
+    cfg.methods.retain(|m| *m != cnn);
+    let first = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
+    // ... but a family with no results yet (here the CNN) may be added with
+    // its own recipe; the others' results are kept, and the report records
+    // the new recipe.
+    let mut with_cnn = cfg.clone();
+    with_cnn.methods.push(cnn.clone());
+    with_cnn.cnn_recipe.epochs = 1;
+    let second = run_crossval(&with_cnn, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
+    assert_eq!(second.per_map.len(), first.per_map.len() + 1);
+    assert_eq!(second.per_map[..first.per_map.len()], first.per_map[..]);
+    assert_eq!(second.config.cnn_recipe.epochs, 1);
+    let run: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tmp.path().join("folds/a/semapp-cnn31/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(run["recipe"]["epochs"], 1, "{run}");
+    // Once it has results, its recipe is fixed.
+    with_cnn.cnn_recipe.epochs = 2;
+    assert!(run_crossval(&with_cnn, &scenes, tmp.path(), Device::flex(), &Quiet).is_err());
+}
+
+#[test]
+fn speed_is_scored_in_metres_per_second_where_people_passed() {
+    // Pavement is walked at 1.4 m/s everywhere, terrain at 0.7 m/s on a
+    // third of its cells and never elsewhere: the class prior is exact on
+    // the observed cells, the mean-speed baseline is not.
+    let with_speed = |name: &str, offset: usize| {
+        let mut s = stripes(name, offset);
+        let (w, h) = (s.meta.width, s.meta.height);
+        let mut speed = semapp_core::grid::Grid::zeros(w, h);
+        for i in 0..w * h {
+            if s.semantics.channel(0)[i] > 0.5 {
+                speed.data_mut()[i] = 1.4;
+            } else if i % 3 == 0 {
+                speed.data_mut()[i] = 0.7;
+            }
+        }
+        s.speed = Some(speed);
+        s
+    };
+    let scenes = vec![with_speed("a", 0), with_speed("b", 3), with_speed("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = config();
+    cfg.target = Target::Speed;
+    cfg.methods = vec![Method::Uniform, Method::ClassPrior];
+    let report = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
+    let mean = |m: &str, k: &str| {
+        report
+            .summary
+            .iter()
+            .find(|s| s.method == m)
+            .unwrap()
+            .get(k)
+            .unwrap()
+            .mean
+    };
+    assert!(mean("class-prior", "speed_mae_mps") < 1e-6);
+    assert!(mean("class-prior", "speed_bias_mps").abs() < 1e-6);
+    // Mean speed over the training maps' observed cells lies between 0.7
+    // and 1.4, so the constant is wrong on every cell.
+    assert!(mean("uniform", "speed_mae_mps") > 0.1);
+    assert!(report.per_map.iter().all(|r| r.metrics.get("kl").is_none()));
+    assert_eq!(report.pairwise[0].metric, "speed_mae_mps");
+    assert_eq!(report.pairwise[0].b_wins, 3);
+    let md = std::fs::read_to_string(tmp.path().join("report.md")).unwrap();
+    assert!(md.contains("speed MAE (m/s)"), "{md}");
 }

@@ -11,7 +11,7 @@ use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::eval::crossval::{
     run_crossval, CrossvalConfig, CrossvalObserver, GroundDistanceName, Method,
 };
-use semapp_core::eval::report::MapResult;
+use semapp_core::eval::report::{summary_table_header, MapResult};
 use semapp_core::models::{device_by_name, ModelKind};
 
 #[derive(Subcommand)]
@@ -55,7 +55,8 @@ pub struct CrossvalArgs {
     /// Comma-separated methods.
     #[arg(long, default_value = "semapp2,mae-semapp2,semapp,uniform,class-prior")]
     pub models: String,
-    /// Ground truth to predict and score: occupancy, dwell or stops.
+    /// Ground truth to predict and score: occupancy, dwell, stops (distributions: KL, EMD) or
+    /// speed (m/s errors on the cells where someone passed).
     #[arg(long, default_value = "occupancy")]
     pub target: Target,
     /// Output directory (reports, figures, per-fold runs); rerun with the same arguments to resume.
@@ -88,14 +89,7 @@ impl CrossvalObserver for BarObserver {
         }
     }
     fn on_result(&self, r: &MapResult) {
-        println!(
-            "    KL {:.4}  rKL {:.4}  paper EMD {:.3}  spatial EMD {:.3} m  ({:.0} s)",
-            r.metrics.kl,
-            r.metrics.reverse_kl,
-            r.metrics.paper_emd,
-            r.metrics.spatial_emd_m,
-            r.seconds
-        );
+        println!("    {}  ({:.0} s)", r.metrics.describe(), r.seconds);
     }
 }
 
@@ -131,9 +125,10 @@ fn ablation(a: &AblationArgs) -> Result<()> {
     }
     let mut table = format!(
         "# Ablation: {} ({})\n\nEach row is a full leave-one-map-out cross-validation; mean ± \
-         population std over its test maps. Lower is better.\n\n| {} | method | maps | KL(P‖Q) | \
-         KL(Q‖P) | paper EMD | spatial EMD (m) |\n| --- | --- | --- | --- | --- | --- | --- |\n",
-        a.vary, a.base.target, a.vary
+         population std over its test maps (metrics as in each run's report.md).\n\n{}",
+        a.vary,
+        a.base.target,
+        summary_table_header(a.base.target, &[a.vary.as_str()])
     );
     let start = Instant::now();
     for v in &values {
@@ -170,7 +165,7 @@ fn ablation(a: &AblationArgs) -> Result<()> {
         println!("== {} = {v}", a.vary);
         let report = crossval(&c)?;
         for s in &report.summary {
-            table.push_str(&format!("| {v} | {} |\n", s.table_cells()));
+            table.push_str(&format!("| {v} | {} |\n", s.table_cells(a.base.target)));
         }
     }
     std::fs::create_dir_all(&a.base.out)?;

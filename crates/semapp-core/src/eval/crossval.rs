@@ -22,12 +22,12 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::report::{CrossvalReport, MapResult, MetricRow};
-use super::{uniform_walkable_prior, ClassPrior, EvalError};
+use super::{mean_speed_prior, uniform_walkable_prior, ClassPrior, EvalError};
 use crate::crops::{scene_seed, sliding_windows, CropSampler, Symmetry};
 use crate::dataset::{read_npy, write_npy, Scene, Target};
 use crate::export::{render_comparison, render_heatmap, render_semantics};
 use crate::grid::Grid;
-use crate::metrics::{score, GroundDistance, MetricsError};
+use crate::metrics::{score, speed_errors, GroundDistance, MetricsError};
 use crate::models::{ModelKind, ModelSpec};
 use crate::train::{
     read_json, write_json, Predictor, Recipe, TargetScale, TrainConfig, TrainError, TrainObserver,
@@ -221,13 +221,35 @@ pub fn run_crossval(
         // (fold, method) results are independent: a rerun may add or drop
         // test maps and methods, but everything else must match the results
         // already there.
+        // A family's training recipe may change too while no network of
+        // that family has started in this folder (e.g. adding the CNN with
+        // its own epoch budget to a finished ViT run).
         let old: CrossvalConfig = read_json(&cfg_path)?;
-        let same_otherwise = CrossvalConfig {
+        let mut expected = CrossvalConfig {
             folds: cfg.folds.clone(),
             methods: cfg.methods.clone(),
             ..old
         };
-        if &same_otherwise != cfg {
+        for cnn in [false, true] {
+            let (was, now) = if cnn {
+                (&mut expected.cnn_recipe, &cfg.cnn_recipe)
+            } else {
+                (&mut expected.vit_recipe, &cfg.vit_recipe)
+            };
+            if was != now {
+                if let Some(started) = started_run(out, &cfg.methods, cnn) {
+                    return Err(CrossvalError::Setup(format!(
+                        "{} holds {} trained with another {} recipe (epochs, learning rate, ...); \
+                         use the same training flags or another --out",
+                        out.display(),
+                        started.display(),
+                        if cnn { "CNN" } else { "ViT" }
+                    )));
+                }
+                *was = now.clone();
+            }
+        }
+        if &expected != cfg {
             return Err(CrossvalError::Setup(format!(
                 "{} holds a cross-validation with another configuration; use another --out",
                 out.display()
@@ -286,6 +308,10 @@ pub fn run_crossval(
             observer.on_task(fi, cfg.folds.len(), test_name, &label, false);
             let start = Instant::now();
             let prediction = match method {
+                Method::Uniform if cfg.target == Target::Speed => {
+                    let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
+                    mean_speed_prior(&refs, test)?
+                }
                 Method::Uniform => uniform_walkable_prior(test)?,
                 Method::ClassPrior => {
                     let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
@@ -339,7 +365,16 @@ pub fn run_crossval(
                         .unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height))
                 }
             };
-            let s = score(truth, &prediction, test.meta.cell_m, cfg.ground.into())?;
+            let metrics = if cfg.target.is_distribution() {
+                MetricRow::from(&score(
+                    truth,
+                    &prediction,
+                    test.meta.cell_m,
+                    cfg.ground.into(),
+                )?)
+            } else {
+                MetricRow::from(&speed_errors(truth, &prediction)?)
+            };
             let npy = fold_dir.join(format!("{label}.npy"));
             write_npy(
                 &npy,
@@ -359,7 +394,7 @@ pub fn run_crossval(
                 method: label,
                 train: train.clone(),
                 val: val.clone(),
-                metrics: MetricRow::from(&s),
+                metrics,
                 seconds: start.elapsed().as_secs_f64(),
             };
             write_json(&res_path, &r)?;
@@ -372,6 +407,27 @@ pub fn run_crossval(
     let md = out.join("report.md");
     std::fs::write(&md, report.to_markdown()).map_err(io(&md))?;
     Ok(report)
+}
+
+/// The first result or training folder in `out` of a network among
+/// `methods` from the CNN family (`cnn`) or the ViT family.
+fn started_run(out: &Path, methods: &[Method], cnn: bool) -> Option<PathBuf> {
+    let folds: Vec<PathBuf> = std::fs::read_dir(out.join("folds"))
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    methods
+        .iter()
+        .filter(
+            |m| matches!(m, Method::Network { kind, .. } if (*kind == ModelKind::Semapp) == cnn),
+        )
+        .flat_map(|m| {
+            let label = m.label();
+            folds
+                .iter()
+                .flat_map(move |d| [d.join(format!("{label}.json")), d.join(&label)])
+        })
+        .find(|p| p.exists())
 }
 
 /// Reads a finished method's prediction back (for figures and re-scoring).

@@ -26,6 +26,10 @@ pub enum EvalError {
 /// per cell, so maps of different sizes weigh alike), spread over a test
 /// map by its class fractions and normalised to sum 1. It shows how much
 /// of a prior the classes alone explain, before any context.
+///
+/// For speed, which is not a distribution, it is each class's mean speed
+/// (m/s) over the training cells where someone passed (a class nobody
+/// crossed gets the mean over all classes), mixed by the class fractions.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ClassPrior {
     pub target: Target,
@@ -50,7 +54,12 @@ impl ClassPrior {
                     s.meta.class_set.name.clone(),
                 ));
             }
-            let mean = gt.sum() / gt.len().max(1) as f64;
+            let speed = !target.is_distribution();
+            let mean = if speed {
+                1.0
+            } else {
+                gt.sum() / gt.len().max(1) as f64
+            };
             if mean <= 0.0 {
                 continue;
             }
@@ -59,15 +68,34 @@ impl ClassPrior {
                     continue;
                 }
                 for (&f, &g) in s.semantics.channel(c).iter().zip(gt.data()) {
+                    // Speed is only defined where someone passed.
+                    if speed && g <= 0.0 {
+                        continue;
+                    }
                     mass[c] += f as f64 * g as f64 / mean;
                     area[c] += f as f64;
                 }
             }
         }
+        let fallback = if target.is_distribution() {
+            0.0
+        } else {
+            let (m, a) = (mass.iter().sum::<f64>(), area.iter().sum::<f64>());
+            if a > 0.0 {
+                m / a
+            } else {
+                return Err(EvalError::NoTrainingTruth(target));
+            }
+        };
         let density = mass
             .iter()
             .zip(&area)
-            .map(|(m, a)| if *a > 0.0 { m / a } else { 0.0 })
+            .zip(&set.channels)
+            .map(|((m, a), ch)| match (ch.kind, *a > 0.0) {
+                (ChannelKind::Exclusive, true) => m / a,
+                (ChannelKind::Exclusive, false) => fallback,
+                _ => 0.0,
+            })
             .collect();
         Ok(Self { target, density })
     }
@@ -88,6 +116,26 @@ impl ClassPrior {
         }
         Ok(g)
     }
+}
+
+/// The uniform baseline for speed: the training maps' mean speed over the
+/// cells where someone passed, everywhere.
+pub fn mean_speed_prior(train: &[&Scene], test: &Scene) -> Result<Grid, EvalError> {
+    let (mut sum, mut n) = (0f64, 0usize);
+    for s in train {
+        if let Some(gt) = s.target(Target::Speed) {
+            for &v in gt.data().iter().filter(|v| **v > 0.0) {
+                sum += v as f64;
+                n += 1;
+            }
+        }
+    }
+    if n == 0 {
+        return Err(EvalError::NoTrainingTruth(Target::Speed));
+    }
+    let mut g = Grid::zeros(test.meta.width, test.meta.height);
+    g.data_mut().fill((sum / n as f64) as f32);
+    Ok(g)
 }
 
 /// The uniform prior over walkable cells: each cell weighted by the fraction

@@ -1,45 +1,115 @@
 //! Cross-validation reports: `report.json` and `report.md`.
 //!
-//! `report.json` schema (all metrics: lower is better):
+//! The metrics depend on the target. Distributions (occupancy, dwell,
+//! stops): `kl` = KL(P‖Q), `reverse_kl`, `paper_emd`, `spatial_emd_m`
+//! (lower is better). Speed, on the cells where the ground truth saw
+//! someone pass: `speed_mae_mps`, `speed_rmse_mps` (lower is better) and
+//! `speed_bias_mps` (mean signed error; 0 is best).
+//!
+//! `report.json` schema:
 //! ```text
 //! {
 //!   "config":   the CrossvalConfig (crossval.json),
 //!   "per_map":  [{ "test", "method", "train": [..], "val": [..],
-//!                  "metrics": { "kl", "reverse_kl", "paper_emd", "spatial_emd_m",
-//!                               "spatial_emd_method" }, "seconds" }],
-//!   "summary":  [{ "method", "maps", "kl" | "reverse_kl" | "paper_emd" | "spatial_emd_m":
-//!                  { "n", "mean", "std_population", "std_sample" } }],
-//!   "pairwise": [{ "a", "b", "maps", "a_wins_kl", "b_wins_kl", "ties_kl",
-//!                  "wilcoxon_p_kl", "wilcoxon_p_spatial_emd" }]
+//!                  "metrics": { <metric>: value, .., "spatial_emd_method" (distributions) },
+//!                  "seconds" }],
+//!   "summary":  [{ "method", "maps", <metric>: { "n", "mean", "std_population", "std_sample" } }],
+//!   "pairwise": [{ "a", "b", "maps", "metric", "a_wins", "b_wins", "ties", "wilcoxon_p",
+//!                  "second_metric", "wilcoxon_p_second" }]
 //! }
 //! ```
 //! Pairwise rows compare two methods on the maps both finished; a "win" is
-//! a strictly lower KL(P‖Q) on a map.
+//! a strictly lower value of the target's first metric (KL(P‖Q), or the
+//! speed MAE) on a map; the second metric is the spatial EMD or the speed
+//! RMSE.
+
+use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
 use super::crossval::CrossvalConfig;
 use super::stats::{summarize, wilcoxon_signed_rank, Summary};
-use crate::metrics::Scores;
+use crate::dataset::Target;
+use crate::metrics::{Scores, SpeedErrors};
 
-/// The four metrics of one prediction.
+/// The metrics reported for a target: (key in JSON, column title).
+pub fn metric_columns(target: Target) -> &'static [(&'static str, &'static str)] {
+    if target.is_distribution() {
+        &[
+            ("kl", "KL(P‖Q)"),
+            ("reverse_kl", "KL(Q‖P)"),
+            ("paper_emd", "paper EMD"),
+            ("spatial_emd_m", "spatial EMD (m)"),
+        ]
+    } else {
+        &[
+            ("speed_mae_mps", "speed MAE (m/s)"),
+            ("speed_rmse_mps", "speed RMSE (m/s)"),
+            ("speed_bias_mps", "speed bias (m/s)"),
+        ]
+    }
+}
+
+/// The metric that decides pairwise wins, and the second one tested.
+pub fn paired_metrics(target: Target) -> (&'static str, &'static str) {
+    if target.is_distribution() {
+        ("kl", "spatial_emd_m")
+    } else {
+        ("speed_mae_mps", "speed_rmse_mps")
+    }
+}
+
+/// The metrics of one prediction, by key (see [`metric_columns`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MetricRow {
-    pub kl: f64,
-    pub reverse_kl: f64,
-    pub paper_emd: f64,
-    pub spatial_emd_m: f64,
-    pub spatial_emd_method: String,
+    /// How the spatial EMD was computed (distributions only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spatial_emd_method: Option<String>,
+    #[serde(flatten)]
+    pub values: BTreeMap<String, f64>,
+}
+
+impl MetricRow {
+    pub fn get(&self, key: &str) -> Option<f64> {
+        self.values.get(key).copied()
+    }
+
+    /// `title value` pairs in column order, for progress lines.
+    pub fn describe(&self) -> String {
+        metric_columns(Target::Occupancy)
+            .iter()
+            .chain(metric_columns(Target::Speed))
+            .filter_map(|(k, title)| self.get(k).map(|v| format!("{title} {v:.4}")))
+            .collect::<Vec<_>>()
+            .join("  ")
+    }
 }
 
 impl From<&Scores> for MetricRow {
     fn from(s: &Scores) -> Self {
+        let values = [
+            ("kl", s.kl),
+            ("reverse_kl", s.reverse_kl),
+            ("paper_emd", s.paper_emd),
+            ("spatial_emd_m", s.spatial_emd.metres),
+        ];
         Self {
-            kl: s.kl,
-            reverse_kl: s.reverse_kl,
-            paper_emd: s.paper_emd,
-            spatial_emd_m: s.spatial_emd.metres,
-            spatial_emd_method: s.spatial_emd.method.to_string(),
+            spatial_emd_method: Some(s.spatial_emd.method.to_string()),
+            values: values.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+        }
+    }
+}
+
+impl From<&SpeedErrors> for MetricRow {
+    fn from(s: &SpeedErrors) -> Self {
+        let values = [
+            ("speed_mae_mps", s.mae),
+            ("speed_rmse_mps", s.rmse),
+            ("speed_bias_mps", s.bias),
+        ];
+        Self {
+            spatial_emd_method: None,
+            values: values.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
         }
     }
 }
@@ -59,33 +129,46 @@ pub struct MapResult {
 pub struct MethodSummary {
     pub method: String,
     pub maps: usize,
-    pub kl: Summary,
-    pub reverse_kl: Summary,
-    pub paper_emd: Summary,
-    pub spatial_emd_m: Summary,
+    /// Summary per metric key.
+    #[serde(flatten)]
+    pub metrics: BTreeMap<String, Summary>,
 }
 
 impl MethodSummary {
-    /// `method | maps | KL | reverse KL | paper EMD | spatial EMD` as markdown
-    /// cells (mean ± population std), for every table that lists methods.
-    pub fn table_cells(&self) -> String {
-        let pm = |s: &Summary| {
-            if s.n == 0 {
-                "-".to_string()
-            } else {
-                format!("{:.4} ± {:.4}", s.mean, s.std_population)
-            }
-        };
-        format!(
-            "{} | {} | {} | {} | {} | {}",
-            self.method,
-            self.maps,
-            pm(&self.kl),
-            pm(&self.reverse_kl),
-            pm(&self.paper_emd),
-            pm(&self.spatial_emd_m)
-        )
+    pub fn get(&self, key: &str) -> Option<&Summary> {
+        self.metrics.get(key)
     }
+
+    /// `method | maps | <metric> | ..` as markdown cells (mean ± population
+    /// std) in the target's column order, for every table that lists methods.
+    pub fn table_cells(&self, target: Target) -> String {
+        let mut cells = format!("{} | {}", self.method, self.maps);
+        for (k, _) in metric_columns(target) {
+            match self.get(k) {
+                Some(s) if s.n > 0 => {
+                    cells.push_str(&format!(" | {:.4} ± {:.4}", s.mean, s.std_population))
+                }
+                _ => cells.push_str(" | -"),
+            }
+        }
+        cells
+    }
+}
+
+/// The header of a table of [`MethodSummary::table_cells`] rows, after
+/// `leading` columns (e.g. `"| data "`).
+pub fn summary_table_header(target: Target, leading: &[&str]) -> String {
+    let titles: Vec<&str> = leading
+        .iter()
+        .copied()
+        .chain(["method", "maps"])
+        .chain(metric_columns(target).iter().map(|(_, t)| *t))
+        .collect();
+    format!(
+        "| {} |\n|{}\n",
+        titles.join(" | "),
+        " --- |".repeat(titles.len())
+    )
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -93,11 +176,14 @@ pub struct Pairwise {
     pub a: String,
     pub b: String,
     pub maps: usize,
-    pub a_wins_kl: usize,
-    pub b_wins_kl: usize,
-    pub ties_kl: usize,
-    pub wilcoxon_p_kl: Option<f64>,
-    pub wilcoxon_p_spatial_emd: Option<f64>,
+    /// The metric that decides wins (the target's first).
+    pub metric: String,
+    pub a_wins: usize,
+    pub b_wins: usize,
+    pub ties: usize,
+    pub wilcoxon_p: Option<f64>,
+    pub second_metric: String,
+    pub wilcoxon_p_second: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -110,6 +196,8 @@ pub struct CrossvalReport {
 
 impl CrossvalReport {
     pub fn build(config: &CrossvalConfig, per_map: Vec<MapResult>) -> Self {
+        let columns = metric_columns(config.target);
+        let (first, second) = paired_metrics(config.target);
         let methods: Vec<String> = config.methods.iter().map(|m| m.label()).collect();
         let rows =
             |m: &str| -> Vec<&MapResult> { per_map.iter().filter(|r| r.method == m).collect() };
@@ -117,32 +205,34 @@ impl CrossvalReport {
             .iter()
             .map(|m| {
                 let r = rows(m);
-                let col = |f: fn(&MetricRow) -> f64| {
-                    summarize(&r.iter().map(|x| f(&x.metrics)).collect::<Vec<_>>())
-                };
+                let metrics = columns
+                    .iter()
+                    .map(|(k, _)| {
+                        let v: Vec<f64> = r.iter().filter_map(|x| x.metrics.get(k)).collect();
+                        (k.to_string(), summarize(&v))
+                    })
+                    .collect();
                 MethodSummary {
                     method: m.clone(),
                     maps: r.len(),
-                    kl: col(|x| x.kl),
-                    reverse_kl: col(|x| x.reverse_kl),
-                    paper_emd: col(|x| x.paper_emd),
-                    spatial_emd_m: col(|x| x.spatial_emd_m),
+                    metrics,
                 }
             })
             .collect();
         let mut pairwise = Vec::new();
         for (i, a) in methods.iter().enumerate() {
             for b in methods.iter().skip(i + 1) {
-                let mut ka = Vec::new();
-                let mut kb = Vec::new();
-                let mut ea = Vec::new();
-                let mut eb = Vec::new();
+                let (mut ka, mut kb, mut ea, mut eb) = (vec![], vec![], vec![], vec![]);
                 for ra in rows(a) {
-                    if let Some(rb) = rows(b).into_iter().find(|r| r.test == ra.test) {
-                        ka.push(ra.metrics.kl);
-                        kb.push(rb.metrics.kl);
-                        ea.push(ra.metrics.spatial_emd_m);
-                        eb.push(rb.metrics.spatial_emd_m);
+                    let Some(rb) = rows(b).into_iter().find(|r| r.test == ra.test) else {
+                        continue;
+                    };
+                    let pair = |k: &str| Some((ra.metrics.get(k)?, rb.metrics.get(k)?));
+                    if let (Some((x, y)), Some((u, v))) = (pair(first), pair(second)) {
+                        ka.push(x);
+                        kb.push(y);
+                        ea.push(u);
+                        eb.push(v);
                     }
                 }
                 let a_wins = ka.iter().zip(&kb).filter(|(x, y)| x < y).count();
@@ -151,11 +241,13 @@ impl CrossvalReport {
                     a: a.clone(),
                     b: b.clone(),
                     maps: ka.len(),
-                    a_wins_kl: a_wins,
-                    b_wins_kl: b_wins,
-                    ties_kl: ka.len() - a_wins - b_wins,
-                    wilcoxon_p_kl: wilcoxon_signed_rank(&ka, &kb),
-                    wilcoxon_p_spatial_emd: wilcoxon_signed_rank(&ea, &eb),
+                    metric: first.to_string(),
+                    a_wins,
+                    b_wins,
+                    ties: ka.len() - a_wins - b_wins,
+                    wilcoxon_p: wilcoxon_signed_rank(&ka, &kb),
+                    second_metric: second.to_string(),
+                    wilcoxon_p_second: wilcoxon_signed_rank(&ea, &eb),
                 });
             }
         }
@@ -167,27 +259,50 @@ impl CrossvalReport {
         }
     }
 
-    /// The paper's layout: method x KL / reverse KL / EMD, then per-map tables.
+    /// The paper's layout: method x KL / reverse KL / EMD (or the speed
+    /// errors), then per-map tables.
     pub fn to_markdown(&self) -> String {
+        let target = self.config.target;
+        let columns = metric_columns(target);
+        let explain = if target.is_distribution() {
+            format!(
+                "Lower is better. Paper EMD: the paper's 8-bit value histogram distance (ignores \
+                 where the mass is); spatial EMD: earth mover's distance in metres ({:?} ground \
+                 distance).",
+                self.config.ground
+            )
+        } else {
+            "Speed is scored on the cells where the ground truth saw someone pass: mean \
+             absolute and root mean squared error (lower is better) and the mean signed error \
+             (bias; negative: too slow)."
+                .to_string()
+        };
         let mut md = format!(
             "# Cross-validation: {} ({} test maps)\n\nMean ± population std over test maps \
-             (sample std in report.json). Lower is better. Paper EMD: the paper's 8-bit value \
-             histogram distance (ignores where the mass is); spatial EMD: earth mover's distance \
-             in metres ({:?} ground distance).\n\n",
-            self.config.target,
+             (sample std in report.json). {explain}\n\n",
+            target,
             self.config.folds.len(),
-            self.config.ground
         );
-        md.push_str("| method | maps | KL(P‖Q) | KL(Q‖P) | paper EMD | spatial EMD (m) |\n");
-        md.push_str("| --- | --- | --- | --- | --- | --- |\n");
+        md.push_str(&summary_table_header(target, &[]));
         for s in &self.summary {
-            md.push_str(&format!("| {} |\n", s.table_cells()));
+            md.push_str(&format!("| {} |\n", s.table_cells(target)));
         }
-        md.push_str(
-            "\n## Pairwise (KL wins on the common maps; two-sided Wilcoxon signed-rank p)\n\n",
-        );
-        md.push_str("| a | b | maps | a wins | b wins | ties | p (KL) | p (spatial EMD) |\n");
-        md.push_str("| --- | --- | --- | --- | --- | --- | --- | --- |\n");
+        let title = |k: &str| {
+            columns
+                .iter()
+                .find(|(key, _)| *key == k)
+                .map_or(k.to_string(), |(_, t)| t.to_string())
+        };
+        if let Some(r) = self.pairwise.first() {
+            md.push_str(&format!(
+                "\n## Pairwise ({} wins on the common maps; two-sided Wilcoxon signed-rank p)\n\n\
+                 | a | b | maps | a wins | b wins | ties | p ({}) | p ({}) |\n\
+                 | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+                title(&r.metric),
+                title(&r.metric),
+                title(&r.second_metric)
+            ));
+        }
         let p = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.4}"));
         for r in &self.pairwise {
             md.push_str(&format!(
@@ -195,20 +310,15 @@ impl CrossvalReport {
                 r.a,
                 r.b,
                 r.maps,
-                r.a_wins_kl,
-                r.b_wins_kl,
-                r.ties_kl,
-                p(r.wilcoxon_p_kl),
-                p(r.wilcoxon_p_spatial_emd)
+                r.a_wins,
+                r.b_wins,
+                r.ties,
+                p(r.wilcoxon_p),
+                p(r.wilcoxon_p_second)
             ));
         }
         let methods: Vec<&str> = self.summary.iter().map(|s| s.method.as_str()).collect();
-        for (title, f) in [
-            ("KL(P‖Q)", (|m: &MetricRow| m.kl) as fn(&MetricRow) -> f64),
-            ("KL(Q‖P)", |m: &MetricRow| m.reverse_kl),
-            ("paper EMD", |m: &MetricRow| m.paper_emd),
-            ("spatial EMD (m)", |m: &MetricRow| m.spatial_emd_m),
-        ] {
+        for (key, title) in columns {
             md.push_str(&format!("\n## Per map: {title}\n\n| test map |"));
             for m in &methods {
                 md.push_str(&format!(" {m} |"));
@@ -221,8 +331,13 @@ impl CrossvalReport {
             for t in &self.config.folds {
                 md.push_str(&format!("| {t} |"));
                 for m in &methods {
-                    match self.per_map.iter().find(|r| &r.test == t && r.method == *m) {
-                        Some(r) => md.push_str(&format!(" {:.4} |", f(&r.metrics))),
+                    let v = self
+                        .per_map
+                        .iter()
+                        .find(|r| &r.test == t && r.method == *m)
+                        .and_then(|r| r.metrics.get(key));
+                    match v {
+                        Some(v) => md.push_str(&format!(" {v:.4} |")),
                         None => md.push_str(" - |"),
                     }
                 }

@@ -87,6 +87,11 @@ pub enum MetricsError {
         /// The empty grid.
         grid: GridRole,
     },
+    /// A speed ground truth in which nobody passed (no cell above zero).
+    #[error(
+        "the speed ground truth has no cell where someone passed, so there is nothing to score"
+    )]
+    NoObservedSpeed,
     /// A scalar parameter (such as `eps` or `cell_m`) is out of range.
     #[error("invalid parameter {name} = {value}: it must be {expected}")]
     InvalidParameter {

@@ -22,6 +22,7 @@ mod paper_emd;
 mod scores;
 mod simplex;
 mod spatial;
+mod speed;
 
 #[cfg(test)]
 mod reference_tests;
@@ -36,3 +37,4 @@ pub use spatial::{
     spatial_emd, EmdMethod, GroundDistance, SpatialEmd, EXACT_EUCLIDEAN_MAX_ARCS,
     GRID16_MAX_OVERESTIMATE,
 };
+pub use speed::{speed_errors, SpeedErrors};

@@ -29,6 +29,18 @@ pub fn score(
     cell_m: f64,
     ground: GroundDistance,
 ) -> Result<Scores, MetricsError> {
+    let (w, h) = same_shape(truth, prediction)?;
+    let (p, q) = (truth.data(), prediction.data());
+    Ok(Scores {
+        kl: kl_divergence(p, q, w, h, PAPER_EPS)?,
+        reverse_kl: reverse_kl(p, q, w, h, PAPER_EPS)?,
+        paper_emd: paper_emd(p, q, w, h)?,
+        spatial_emd: spatial_emd(p, q, w, h, cell_m, ground)?,
+    })
+}
+
+/// The common `(width, height)` of ground truth and prediction.
+pub(crate) fn same_shape(truth: &Grid, prediction: &Grid) -> Result<(usize, usize), MetricsError> {
     let (w, h) = (truth.width(), truth.height());
     if (prediction.width(), prediction.height()) != (w, h) {
         return Err(MetricsError::ShapeMismatch {
@@ -38,13 +50,7 @@ pub fn score(
             q_height: prediction.height(),
         });
     }
-    let (p, q) = (truth.data(), prediction.data());
-    Ok(Scores {
-        kl: kl_divergence(p, q, w, h, PAPER_EPS)?,
-        reverse_kl: reverse_kl(p, q, w, h, PAPER_EPS)?,
-        paper_emd: paper_emd(p, q, w, h)?,
-        spatial_emd: spatial_emd(p, q, w, h, cell_m, ground)?,
-    })
+    Ok((w, h))
 }
 
 impl Scores {
