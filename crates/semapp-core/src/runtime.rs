@@ -37,3 +37,16 @@ pub fn keep_freed_memory() -> bool {
         false
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn glibc_takes_the_settings() {
+        // Process-wide, but harmless for the other tests: it only changes
+        // when freed memory goes back to the kernel.
+        let took = super::keep_freed_memory();
+        let glibc = cfg!(all(target_os = "linux", target_env = "gnu"));
+        let opted_out = std::env::var("SEMAPP_MALLOC").as_deref() == Ok("default");
+        assert_eq!(took, glibc && !opted_out);
+    }
+}
