@@ -221,34 +221,17 @@ pub fn run_crossval(
         // (fold, method) results are independent: a rerun may add or drop
         // test maps and methods, but everything else must match the results
         // already there.
-        // A family's training recipe may change too while no network of
-        // that family has started in this folder (e.g. adding the CNN with
-        // its own epoch budget to a finished ViT run).
+        // The training recipes are checked per training run instead (below),
+        // so that a model family can join a finished run with its own budget
+        // (e.g. the CNN with fewer epochs than the ViTs).
         let old: CrossvalConfig = read_json(&cfg_path)?;
-        let mut expected = CrossvalConfig {
+        let expected = CrossvalConfig {
             folds: cfg.folds.clone(),
             methods: cfg.methods.clone(),
+            vit_recipe: cfg.vit_recipe.clone(),
+            cnn_recipe: cfg.cnn_recipe.clone(),
             ..old
         };
-        for cnn in [false, true] {
-            let (was, now) = if cnn {
-                (&mut expected.cnn_recipe, &cfg.cnn_recipe)
-            } else {
-                (&mut expected.vit_recipe, &cfg.vit_recipe)
-            };
-            if was != now {
-                if let Some(started) = started_run(out, &cfg.methods, cnn) {
-                    return Err(CrossvalError::Setup(format!(
-                        "{} holds {} trained with another {} recipe (epochs, learning rate, ...); \
-                         use the same training flags or another --out",
-                        out.display(),
-                        started.display(),
-                        if cnn { "CNN" } else { "ViT" }
-                    )));
-                }
-                *was = now.clone();
-            }
-        }
         if &expected != cfg {
             return Err(CrossvalError::Setup(format!(
                 "{} holds a cross-validation with another configuration; use another --out",
@@ -256,6 +239,7 @@ pub fn run_crossval(
             )));
         }
     }
+    check_recipes(cfg, out)?;
     write_json(&cfg_path, cfg)?;
     let find = |n: &str| scenes.iter().find(|s| s.meta.name == n);
     for t in &cfg.folds {
@@ -409,25 +393,38 @@ pub fn run_crossval(
     Ok(report)
 }
 
-/// The first result or training folder in `out` of a network among
-/// `methods` from the CNN family (`cnn`) or the ViT family.
-fn started_run(out: &Path, methods: &[Method], cnn: bool) -> Option<PathBuf> {
-    let folds: Vec<PathBuf> = std::fs::read_dir(out.join("folds"))
-        .ok()?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .collect();
-    methods
-        .iter()
-        .filter(
-            |m| matches!(m, Method::Network { kind, .. } if (*kind == ModelKind::Semapp) == cnn),
-        )
-        .flat_map(|m| {
-            let label = m.label();
-            folds
-                .iter()
-                .flat_map(move |d| [d.join(format!("{label}.json")), d.join(&label)])
-        })
-        .find(|p| p.exists())
+/// Refuses to reuse a network's finished or started training run in `out`
+/// whose recipe differs from the one `cfg` gives its family.
+fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(out.join("folds")) else {
+        return Ok(());
+    };
+    let folds: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    for m in &cfg.methods {
+        let Method::Network { kind, .. } = m else {
+            continue;
+        };
+        let (recipe, family) = if *kind == ModelKind::Semapp {
+            (&cfg.cnn_recipe, "CNN")
+        } else {
+            (&cfg.vit_recipe, "ViT")
+        };
+        for d in &folds {
+            let path = d.join(m.label()).join("config.json");
+            if !path.exists() {
+                continue;
+            }
+            let run: TrainConfig = read_json(&path)?;
+            if &run.recipe != recipe {
+                return Err(CrossvalError::Setup(format!(
+                    "{} was trained with another {family} recipe (epochs, learning rate, ...) \
+                     than this command's; use the same training flags or another --out",
+                    path.display()
+                )));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Reads a finished method's prediction back (for figures and re-scoring).
