@@ -46,6 +46,7 @@ impl ClassPrior {
         let set = &first.meta.class_set;
         let nc = set.len();
         let (mut mass, mut area) = (vec![0f64; nc], vec![0f64; nc]);
+        let speed = !target.is_distribution();
         for s in train {
             let Some(gt) = s.target(target) else { continue };
             if s.meta.class_set.channels != set.channels {
@@ -54,7 +55,6 @@ impl ClassPrior {
                     s.meta.class_set.name.clone(),
                 ));
             }
-            let speed = !target.is_distribution();
             let mean = if speed {
                 1.0
             } else {
@@ -77,7 +77,7 @@ impl ClassPrior {
                 }
             }
         }
-        let fallback = if target.is_distribution() {
+        let fallback = if !speed {
             0.0
         } else {
             let (m, a) = (mass.iter().sum::<f64>(), area.iter().sum::<f64>());

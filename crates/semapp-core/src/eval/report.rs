@@ -70,6 +70,13 @@ pub struct MetricRow {
 }
 
 impl MetricRow {
+    fn new(spatial_emd_method: Option<String>, values: &[(&str, f64)]) -> Self {
+        Self {
+            spatial_emd_method,
+            values: values.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+        }
+    }
+
     pub fn get(&self, key: &str) -> Option<f64> {
         self.values.get(key).copied()
     }
@@ -93,10 +100,7 @@ impl From<&Scores> for MetricRow {
             ("paper_emd", s.paper_emd),
             ("spatial_emd_m", s.spatial_emd.metres),
         ];
-        Self {
-            spatial_emd_method: Some(s.spatial_emd.method.to_string()),
-            values: values.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
-        }
+        Self::new(Some(s.spatial_emd.method.to_string()), &values)
     }
 }
 
@@ -107,10 +111,7 @@ impl From<&SpeedErrors> for MetricRow {
             ("speed_rmse_mps", s.rmse),
             ("speed_bias_mps", s.bias),
         ];
-        Self {
-            spatial_emd_method: None,
-            values: values.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
-        }
+        Self::new(None, &values)
     }
 }
 
@@ -156,7 +157,7 @@ impl MethodSummary {
 }
 
 /// The header of a table of [`MethodSummary::table_cells`] rows, after
-/// `leading` columns (e.g. `"| data "`).
+/// the `leading` column titles (e.g. `&["data"]`).
 pub fn summary_table_header(target: Target, leading: &[&str]) -> String {
     let titles: Vec<&str> = leading
         .iter()
