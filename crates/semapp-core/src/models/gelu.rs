@@ -19,7 +19,11 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, TensorMetadata};
 use burn::prelude::*;
 use burn::tensor::DType;
+use multiversion::multiversion;
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
+
+use super::flex_kernels::{contiguous, filled_by};
 
 /// GELU as a backend operation with its own backward.
 #[backend_extension(Flex, Autodiff)]
@@ -49,7 +53,7 @@ const INV_SQRT_2PI: f32 = 0.398_942_3;
 /// `exp(x)` for `x <= 0` (Cephes' polynomial after range reduction, relative
 /// error about 1e-7); flushes to 0 below -87.
 #[inline(always)]
-fn exp_nonpos(x: f32) -> f32 {
+pub(crate) fn exp_nonpos(x: f32) -> f32 {
     let x = x.max(-87.0);
     // n = round(x / ln 2) via the 1.5 * 2^23 trick (vectorises without SSE4.1).
     let t = x * std::f32::consts::LOG2_E + 12_582_912.0;
@@ -80,82 +84,35 @@ fn erf_and_gauss(x: f32) -> (f32, f32) {
 }
 
 #[inline(always)]
-fn gelu_rows(x: &[f32], out: &mut [f32]) {
+fn gelu_rows(x: &[f32], out: &mut [MaybeUninit<f32>]) {
     for (o, &v) in out.iter_mut().zip(x) {
         let (erf, _) = erf_and_gauss(v);
-        *o = 0.5 * v * (1.0 + erf);
+        o.write(0.5 * v * (1.0 + erf));
     }
 }
 
 #[inline(always)]
-fn gelu_backward_rows(x: &[f32], grad: &[f32], out: &mut [f32]) {
+fn gelu_backward_rows(x: &[f32], grad: &[f32], out: &mut [MaybeUninit<f32>]) {
     for ((o, &v), &g) in out.iter_mut().zip(x).zip(grad) {
         let (erf, gauss) = erf_and_gauss(v);
-        *o = g * (0.5 * (1.0 + erf) + v * INV_SQRT_2PI * gauss);
+        o.write(g * (0.5 * (1.0 + erf) + v * INV_SQRT_2PI * gauss));
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-mod simd {
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn gelu_avx512(x: &[f32], out: &mut [f32]) {
-        super::gelu_rows(x, out)
-    }
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn gelu_avx2(x: &[f32], out: &mut [f32]) {
-        super::gelu_rows(x, out)
-    }
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn backward_avx512(x: &[f32], g: &[f32], out: &mut [f32]) {
-        super::gelu_backward_rows(x, g, out)
-    }
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn backward_avx2(x: &[f32], g: &[f32], out: &mut [f32]) {
-        super::gelu_backward_rows(x, g, out)
-    }
-}
-
-fn gelu_chunk(x: &[f32], out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the enabled feature.
-            return unsafe { simd::gelu_avx512(x, out) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { simd::gelu_avx2(x, out) };
-        }
-    }
+/// GELU of a chunk, compiled for AVX-512 and AVX2 + FMA besides the
+/// baseline and picked at run time.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn gelu_chunk(x: &[f32], out: &mut [MaybeUninit<f32>]) {
     gelu_rows(x, out)
 }
 
-fn backward_chunk(x: &[f32], g: &[f32], out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the enabled feature.
-            return unsafe { simd::backward_avx512(x, g, out) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { simd::backward_avx2(x, g, out) };
-        }
-    }
+/// GELU's backward of a chunk (same targets).
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn backward_chunk(x: &[f32], g: &[f32], out: &mut [MaybeUninit<f32>]) {
     gelu_backward_rows(x, g, out)
 }
 
 const CHUNK: usize = 1 << 14;
-
-fn contiguous(t: FloatTensor<Flex>) -> FloatTensor<Flex> {
-    if t.as_slice::<f32>().is_some() {
-        t
-    } else {
-        t.to_contiguous()
-    }
-}
 
 impl GeluOps for Flex {
     fn gelu_erf(x: FloatTensor<Flex>) -> FloatTensor<Flex> {
@@ -163,13 +120,16 @@ impl GeluOps for Flex {
             return Flex::gelu(x);
         }
         let x = contiguous(x);
-        let mut out = FloatTensor::<Flex>::empty(x.shape(), DType::F32);
         let src = x.as_slice::<f32>().expect("contiguous f32");
-        out.storage_mut::<f32>()
-            .par_chunks_mut(CHUNK)
-            .zip(src.par_chunks(CHUNK))
-            .for_each(|(o, s)| gelu_chunk(s, o));
-        out
+        // SAFETY: the chunks of the output and of the input correspond one
+        // to one and `gelu_chunk` writes every element of its output chunk.
+        unsafe {
+            filled_by(x.shape(), |out| {
+                out.par_chunks_mut(CHUNK)
+                    .zip(src.par_chunks(CHUNK))
+                    .for_each(|(o, s)| gelu_chunk(s, o))
+            })
+        }
     }
 
     fn gelu_erf_backward(x: FloatTensor<Flex>, grad: FloatTensor<Flex>) -> FloatTensor<Flex> {
@@ -177,14 +137,16 @@ impl GeluOps for Flex {
             return Flex::gelu_backward(x, grad);
         }
         let (x, grad) = (contiguous(x), contiguous(grad));
-        let mut out = FloatTensor::<Flex>::empty(x.shape(), DType::F32);
         let xs = x.as_slice::<f32>().expect("contiguous f32");
         let gs = grad.as_slice::<f32>().expect("contiguous f32");
-        out.storage_mut::<f32>()
-            .par_chunks_mut(CHUNK)
-            .zip(xs.par_chunks(CHUNK).zip(gs.par_chunks(CHUNK)))
-            .for_each(|(o, (s, g))| backward_chunk(s, g, o));
-        out
+        // SAFETY: as in `gelu_erf`.
+        unsafe {
+            filled_by(x.shape(), |out| {
+                out.par_chunks_mut(CHUNK)
+                    .zip(xs.par_chunks(CHUNK).zip(gs.par_chunks(CHUNK)))
+                    .for_each(|(o, (s, g))| backward_chunk(s, g, o))
+            })
+        }
     }
 }
 
@@ -259,11 +221,18 @@ mod tests {
     #[test]
     fn fast_gelu_and_its_derivative_match_the_exact_formula() {
         let xs: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.006).collect();
-        let mut y = vec![0f32; xs.len()];
+        let mut y = vec![MaybeUninit::new(0f32); xs.len()];
         let g = vec![1f32; xs.len()];
-        let mut dy = vec![0f32; xs.len()];
+        let mut dy = vec![MaybeUninit::new(0f32); xs.len()];
         gelu_chunk(&xs, &mut y);
         backward_chunk(&xs, &g, &mut dy);
+        // SAFETY: initialised above (and overwritten by the kernels).
+        let (y, dy) = unsafe {
+            (
+                y.iter().map(|v| v.assume_init()).collect::<Vec<f32>>(),
+                dy.iter().map(|v| v.assume_init()).collect::<Vec<f32>>(),
+            )
+        };
         for ((&x, &v), &d) in xs.iter().zip(&y).zip(&dy) {
             let (want, dwant) = reference(x as f64);
             assert!(

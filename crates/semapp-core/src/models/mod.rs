@@ -3,8 +3,11 @@
 //! tensor API; the backend is the runtime [`Device`] (flex on CPU by
 //! default, wgpu or CUDA with the matching features).
 
+pub mod attention;
 pub mod densenet;
+mod flex_kernels;
 pub mod gelu;
+pub mod layer_norm;
 pub mod vit;
 
 use std::path::Path;

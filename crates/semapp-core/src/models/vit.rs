@@ -14,15 +14,19 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
-use burn::tensor::module::{attention, linear};
-use burn::tensor::ops::AttentionModuleOptions;
+use burn::tensor::module::linear;
 use burn::tensor::{Distribution, Int};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::attention::attention;
 use super::gelu::gelu;
+use super::layer_norm::layer_norm;
 use super::ModelsError;
+
+/// LayerNorm epsilon of every norm (MAE's `partial(nn.LayerNorm, eps=1e-6)`).
+const LN_EPS: f64 = 1e-6;
 
 /// Architecture of a ViT autoencoder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -177,7 +181,7 @@ impl VitConfig {
             cls_token: token(d),
             pos_embed: Tensor::from_data(TensorData::new(pos, [1, n, d]), device),
             blocks,
-            norm: LayerNormConfig::new(d).with_epsilon(1e-6).init(device),
+            norm: LayerNormConfig::new(d).with_epsilon(LN_EPS).init(device),
             decoder_embed: LinearConfig::new(d, self.decoder_dim).init(device),
             mask_token: token(self.decoder_dim),
             decoder_pos_embed: Tensor::from_data(
@@ -186,7 +190,7 @@ impl VitConfig {
             ),
             decoder_blocks,
             decoder_norm: LayerNormConfig::new(self.decoder_dim)
-                .with_epsilon(1e-6)
+                .with_epsilon(LN_EPS)
                 .init(device),
             decoder_pred: LinearConfig::new(
                 self.decoder_dim,
@@ -265,7 +269,7 @@ impl SelfAttention {
             .swap_dims(1, 2)
         };
         let (q, k, v) = (project(0), project(1), project(2));
-        let out = attention(q, k, v, None, None, AttentionModuleOptions::default());
+        let out = attention(q, k, v);
         self.proj.forward(out.swap_dims(1, 2).reshape([b, n, d]))
     }
 }
@@ -284,19 +288,21 @@ impl Block {
     fn new(dim: usize, heads: usize, mlp_ratio: f64, device: &Device) -> Self {
         let hidden = (dim as f64 * mlp_ratio).round() as usize;
         Self {
-            norm1: LayerNormConfig::new(dim).with_epsilon(1e-6).init(device),
+            norm1: LayerNormConfig::new(dim).with_epsilon(LN_EPS).init(device),
             attn: SelfAttention::new(dim, heads, device),
-            norm2: LayerNormConfig::new(dim).with_epsilon(1e-6).init(device),
+            norm2: LayerNormConfig::new(dim).with_epsilon(LN_EPS).init(device),
             fc1: LinearConfig::new(dim, hidden).init(device),
             fc2: LinearConfig::new(hidden, dim).init(device),
         }
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let x = x.clone() + self.attn.forward(self.norm1.forward(x));
-        let h = self
-            .fc2
-            .forward(gelu(self.fc1.forward(self.norm2.forward(x.clone()))));
+        let x = x.clone() + self.attn.forward(layer_norm(&self.norm1, x, LN_EPS));
+        let h = self.fc2.forward(gelu(self.fc1.forward(layer_norm(
+            &self.norm2,
+            x.clone(),
+            LN_EPS,
+        ))));
         x + h
     }
 }
@@ -396,7 +402,7 @@ impl Vit {
         for blk in &self.blocks {
             x = blk.forward(x);
         }
-        self.norm.forward(x)
+        layer_norm(&self.norm, x, LN_EPS)
     }
 
     fn decode(&self, latent: Tensor<3>, mask: Option<&PatchMask>) -> Tensor<3> {
@@ -425,7 +431,9 @@ impl Vit {
         for blk in &self.decoder_blocks {
             x = blk.forward(x);
         }
-        let x = self.decoder_pred.forward(self.decoder_norm.forward(x));
+        let x = self
+            .decoder_pred
+            .forward(layer_norm(&self.decoder_norm, x, LN_EPS));
         x.narrow(1, 1, l)
     }
 

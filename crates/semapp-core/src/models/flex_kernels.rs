@@ -1,0 +1,49 @@
+//! Buffers for the flex kernels of the backend extensions (`gelu`,
+//! `layer_norm`, `attention`).
+
+use std::mem::MaybeUninit;
+
+use burn::backend::tensor::FloatTensor;
+use burn::backend::Flex;
+use burn::tensor::{Shape, TensorData};
+
+/// `t` itself if its f32 values are one contiguous run from offset 0, else
+/// a contiguous copy.
+pub(crate) fn contiguous(t: FloatTensor<Flex>) -> FloatTensor<Flex> {
+    if t.as_slice::<f32>().is_some() {
+        t
+    } else {
+        t.to_contiguous()
+    }
+}
+
+/// A new f32 tensor of `shape` whose values `fill` writes, without zeroing
+/// the buffer first (flex's `empty` zero-fills, a `memset` of every output
+/// that the kernel then overwrites).
+///
+/// # Safety
+/// `fill` must initialise every element of the slice it is given.
+pub(crate) unsafe fn filled_by(
+    shape: Shape,
+    fill: impl FnOnce(&mut [MaybeUninit<f32>]),
+) -> FloatTensor<Flex> {
+    let n = shape.num_elements();
+    let mut values: Vec<f32> = Vec::with_capacity(n);
+    fill(&mut values.spare_capacity_mut()[..n]);
+    // SAFETY: `fill` initialised the first n elements (the caller's contract).
+    unsafe { assume_filled(values, shape) }
+}
+
+/// `values` as a tensor of `shape`, after a kernel wrote its first
+/// `shape.num_elements()` elements through `spare_capacity_mut`.
+///
+/// # Safety
+/// Those elements must all have been initialised, and `values` must have
+/// been empty with at least that capacity.
+pub(crate) unsafe fn assume_filled(mut values: Vec<f32>, shape: Shape) -> FloatTensor<Flex> {
+    let n = shape.num_elements();
+    debug_assert!(values.is_empty() && values.capacity() >= n);
+    // SAFETY: the caller's contract.
+    unsafe { values.set_len(n) };
+    FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
+}
