@@ -28,7 +28,7 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-use super::flex_kernels::{assume_filled, contiguous, filled_by};
+use super::flex_kernels::{assume_filled, contiguous, filled_by, lane_sum2, LANES};
 
 use super::gelu::exp_nonpos;
 
@@ -139,10 +139,6 @@ unsafe fn product(
     }
 }
 
-/// Lanes of the explicit accumulators below: reductions in a fixed lane
-/// order, which the compiler can keep in one vector register.
-const LANES: usize = 16;
-
 /// Maximum of a row.
 #[inline(always)]
 fn row_max(row: &[f32]) -> f32 {
@@ -157,25 +153,6 @@ fn row_max(row: &[f32]) -> f32 {
     acc.iter()
         .chain(tail)
         .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m })
-}
-
-/// Sum of `a * b` over two rows.
-#[inline(always)]
-fn row_dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for ((s, &p), &q) in acc.iter_mut().zip(x).zip(y) {
-            *s += p * q;
-        }
-    }
-    acc.iter().sum::<f32>() + tail
 }
 
 /// `P = softmax(q k^T * scale)` for one head, into `p` (`n x n`).
@@ -285,7 +262,7 @@ fn backward_head(h: Head<'_>, n: usize, d: usize) {
     }
     // dS = P * (dP - rowsum(P * dP))
     for (p_row, ds_row) in p.chunks_exact(n).zip(ds.chunks_exact_mut(n)) {
-        let dot = row_dot(p_row, ds_row);
+        let dot = lane_sum2(p_row, ds_row, |a, b| a * b);
         for (x, &pv) in ds_row.iter_mut().zip(p_row) {
             *x = pv * (*x - dot);
         }

@@ -47,3 +47,54 @@ pub(crate) unsafe fn assume_filled(mut values: Vec<f32>, shape: Shape) -> FloatT
     unsafe { values.set_len(n) };
     FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
 }
+
+/// Lanes of the explicit accumulators below: a float sum in a fixed lane
+/// order, which the compiler keeps in vector registers (a plain `sum()` is
+/// one sequential dependency chain, since float addition does not
+/// reassociate).
+pub(crate) const LANES: usize = 16;
+
+/// `sum_i f(a_i, b_i)` with [`LANES`] accumulators.
+#[inline(always)]
+pub(crate) fn lane_sum2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    let mut acc = [0.0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(&x, &y)| f(x, y))
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for ((s, &p), &q) in acc.iter_mut().zip(x).zip(y) {
+            *s += f(p, q);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `sum_i f(a_i, b_i, c_i)` with [`LANES`] accumulators.
+#[inline(always)]
+pub(crate) fn lane_sum3(a: &[f32], b: &[f32], c: &[f32], f: impl Fn(f32, f32, f32) -> f32) -> f32 {
+    debug_assert!(a.len() == b.len() && b.len() == c.len());
+    let mut acc = [0.0f32; LANES];
+    let (ca, cb, cc) = (
+        a.chunks_exact(LANES),
+        b.chunks_exact(LANES),
+        c.chunks_exact(LANES),
+    );
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .zip(cc.remainder())
+        .map(|((&x, &y), &z)| f(x, y, z))
+        .sum();
+    for ((x, y), z) in ca.zip(cb).zip(cc) {
+        for (((s, &p), &q), &r) in acc.iter_mut().zip(x).zip(y).zip(z) {
+            *s += f(p, q, r);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}

@@ -26,7 +26,7 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-use super::flex_kernels::{contiguous, filled_by};
+use super::flex_kernels::{contiguous, filled_by, lane_sum2, lane_sum3};
 
 /// LayerNorm over the last dimension as a backend operation with its own
 /// backward.
@@ -109,8 +109,8 @@ const ROWS_PER_TASK: usize = 32;
 #[inline(always)]
 fn row_stats(row: &[f32], epsilon: f32) -> (f32, f32) {
     let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let var = row.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let mean = lane_sum2(row, row, |v, _| v) / n;
+    let var = lane_sum2(row, row, |v, _| (v - mean) * (v - mean)) / n;
     (mean, 1.0 / (var + epsilon).sqrt())
 }
 
@@ -151,21 +151,17 @@ fn backward_rows(
         .zip(dx.chunks_exact_mut(d))
     {
         let (mean, rstd) = row_stats(row, epsilon);
-        // mean of g = grad * gamma, and of g * xhat
-        let (mut sum_g, mut sum_gx) = (0.0f32, 0.0f32);
-        for (((&v, &dy), &w), (dg, db)) in row
+        for ((&v, &dy), (dg, db)) in row
             .iter()
             .zip(g_row)
-            .zip(gamma)
             .zip(d_gamma.iter_mut().zip(d_beta.iter_mut()))
         {
-            let xhat = (v - mean) * rstd;
-            *dg += dy * xhat;
+            *dg += dy * (v - mean) * rstd;
             *db += dy;
-            sum_g += dy * w;
-            sum_gx += dy * w * xhat;
         }
-        let (mean_g, mean_gx) = (sum_g / n, sum_gx / n);
+        // means of g = grad * gamma and of g * xhat
+        let mean_g = lane_sum2(g_row, gamma, |dy, w| dy * w) / n;
+        let mean_gx = lane_sum3(g_row, gamma, row, |dy, w, v| dy * w * (v - mean)) * rstd / n;
         for (((o, &v), &dy), &w) in dx_row.iter_mut().zip(row).zip(g_row).zip(gamma) {
             let xhat = (v - mean) * rstd;
             o.write(rstd * (dy * w - mean_g - xhat * mean_gx));

@@ -1,0 +1,95 @@
+//! The patched paths of vendor/burn-flex (vendor/README.md) against plain
+//! Rust references: products into uninitialised buffers, and elementwise
+//! ops that split over the thread pool above 256 Ki elements.
+
+use burn::prelude::*;
+
+/// Deterministic values in [-1, 1).
+fn values(n: usize, seed: u32) -> Vec<f32> {
+    (0..n as u32)
+        .map(|i| {
+            let h = (i ^ seed).wrapping_mul(2_654_435_761).rotate_left(13);
+            (h % 2000) as f32 / 1000.0 - 1.0
+        })
+        .collect()
+}
+
+fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D]) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(v, shape), &Device::flex())
+}
+
+fn read<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().expect("f32")
+}
+
+// 640 x 512 = 327,680 elements: above the threshold, not a multiple of the
+// 16 Ki-element chunks.
+const ROWS: usize = 640;
+const COLS: usize = 512;
+
+#[test]
+fn large_row_broadcast_add_matches_the_elementwise_sum() {
+    let x = values(ROWS * COLS, 1);
+    let b = values(COLS, 2);
+    let got = read(tensor(x.clone(), [ROWS, COLS]) + tensor(b.clone(), [1, COLS]));
+    for (i, (g, v)) in got.iter().zip(&x).enumerate() {
+        assert_eq!(*g, v + b[i % COLS], "element {i}");
+    }
+    // The same through a 3-D broadcast of the last dim.
+    let got = read(
+        tensor(x.clone(), [4, ROWS / 4, COLS]) * tensor(b.clone(), [COLS]).reshape([1, 1, COLS]),
+    );
+    for (i, (g, v)) in got.iter().zip(&x).enumerate() {
+        assert_eq!(*g, v * b[i % COLS], "element {i}");
+    }
+}
+
+#[test]
+fn large_unary_scalar_and_same_shape_ops_match_their_scalar_formulas() {
+    let x = values(ROWS * COLS, 3);
+    let y = values(ROWS * COLS, 4);
+    let exp = read(tensor(x.clone(), [ROWS, COLS]).exp());
+    let scaled = read(tensor(x.clone(), [ROWS, COLS]) * 3.0 - 0.5);
+    let diff = read(tensor(x.clone(), [ROWS, COLS]) - tensor(y.clone(), [ROWS, COLS]));
+    let pow = read(tensor(x.clone(), [ROWS, COLS]).powf(tensor(y.clone(), [ROWS, COLS]).abs()));
+    for i in 0..x.len() {
+        assert_eq!(exp[i], x[i].exp(), "exp, element {i}");
+        assert_eq!(scaled[i], x[i] * 3.0 - 0.5, "scalar ops, element {i}");
+        assert_eq!(diff[i], x[i] - y[i], "sub, element {i}");
+        let want = x[i].powf(y[i].abs());
+        assert!(
+            pow[i] == want || (pow[i].is_nan() && want.is_nan()),
+            "powf, element {i}: {} vs {want}",
+            pow[i]
+        );
+    }
+}
+
+#[test]
+fn matrix_products_fill_every_output_element() {
+    // A product whose buffer comes from the allocator right after a large
+    // buffer of NaNs was freed: any element gemm failed to write would show.
+    drop(read(tensor(vec![f32::NAN; 300 * 300], [300, 300]) * 1.0));
+    let (m, k, n) = (70, 33, 90);
+    let a = values(m * k, 5);
+    let b = values(k * n, 6);
+    let got = read(tensor(a.clone(), [m, k]).matmul(tensor(b.clone(), [k, n])));
+    let batched = read(
+        tensor([a.clone(), a.clone()].concat(), [2, m, k]).matmul(tensor(b.clone(), [1, k, n])),
+    );
+    for i in 0..m {
+        for j in 0..n {
+            let want: f32 = (0..k).map(|t| a[i * k + t] * b[t * n + j]).sum();
+            for (name, v) in [
+                ("2-D", got[i * n + j]),
+                ("batch 0", batched[i * n + j]),
+                ("batch 1", batched[m * n + i * n + j]),
+            ] {
+                assert!((v - want).abs() < 1e-4, "{name} ({i}, {j}): {v} vs {want}");
+            }
+        }
+    }
+    // An empty inner dimension is a sum of nothing.
+    let empty = read(tensor(vec![], [3, 0]).matmul(tensor(vec![], [0, 4])));
+    assert_eq!(empty, vec![0.0; 12]);
+}
