@@ -9,8 +9,11 @@
 //! On flex this module runs each (sample, head) pair as one task on the rayon
 //! pool: `S = Q K^T / sqrt(d)`, the softmax in place, `O = P V`, with the
 //! products through `gemm` on the 65 x 65 score matrix, which stays in cache.
-//! The backward recomputes `P` rather than storing it. Every other backend
-//! keeps burn's `attention`.
+//! The backward recomputes `P` rather than storing it. The heads are read in
+//! place through their strides (the model's head split is a `swap_dims`
+//! view) and results are written in `[batch, tokens, heads, head_dim]`
+//! order and returned as the permuted view, so neither the split nor the
+//! merge copies. Every other backend keeps burn's `attention`.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -23,12 +26,11 @@ use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, Tensor
 use burn::prelude::*;
 use burn::tensor::module::attention as burn_attention;
 use burn::tensor::ops::AttentionModuleOptions;
-use burn::tensor::DType;
+use burn::tensor::{DType, Shape};
 use multiversion::multiversion;
 use rayon::prelude::*;
-use std::mem::MaybeUninit;
 
-use super::flex_kernels::{assume_filled, contiguous, filled_by, lane_sum2, LANES};
+use super::flex_kernels::{assume_filled, lane_sum2, LANES};
 
 use super::gelu::exp_nonpos;
 
@@ -92,12 +94,43 @@ fn decomposed_backward<B: Backend>(
     (dq, dk, dv)
 }
 
-/// `dst (m x n, row-major) = beta * lhs (m x k) * rhs (k x n)`, operands
-/// given by their column and row strides.
+/// Whether the fused kernels apply: f32 tensors of one `[b, h, n, d]` shape
+/// with at least one token and one channel.
+fn fits(tensors: &[&FloatTensor<Flex>]) -> bool {
+    let shape = tensors[0].shape();
+    shape.num_dims() == 4
+        && shape[2] > 0
+        && shape[3] > 0
+        && tensors
+            .iter()
+            .all(|t| t.dtype() == DType::F32 && t.shape() == shape)
+}
+
+/// A strided matrix operand: `ptr[i * rs + j * cs]`.
+#[derive(Clone, Copy)]
+struct Mat {
+    ptr: *const f32,
+    rs: isize,
+    cs: isize,
+}
+
+impl Mat {
+    /// The transpose (the same memory, strides swapped).
+    fn t(self) -> Self {
+        Self {
+            ptr: self.ptr,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+}
+
+/// `dst (m x n, row stride dst_rs, unit column stride) = beta * lhs (m x k)
+/// * rhs (k x n)`, through `gemm`'s strided interface.
 ///
 /// # Safety
-/// The pointers must cover the strided extents, `dst` m x n writable
-/// elements that do not overlap the operands.
+/// The operands must cover their strided extents, and `dst` m rows of n
+/// writable elements that overlap neither operand nor another task's.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 unsafe fn product(
@@ -105,12 +138,9 @@ unsafe fn product(
     n: usize,
     k: usize,
     dst: *mut f32,
-    lhs: *const f32,
-    lhs_cs: isize,
-    lhs_rs: isize,
-    rhs: *const f32,
-    rhs_cs: isize,
-    rhs_rs: isize,
+    dst_rs: usize,
+    lhs: Mat,
+    rhs: Mat,
     beta: f32,
 ) {
     // SAFETY: the caller's contract; gemm does not read dst (read_dst false).
@@ -121,14 +151,14 @@ unsafe fn product(
             k,
             dst,
             1,
-            n as isize,
+            dst_rs as isize,
             false,
-            lhs,
-            lhs_cs,
-            lhs_rs,
-            rhs,
-            rhs_cs,
-            rhs_rs,
+            lhs.ptr,
+            lhs.cs,
+            lhs.rs,
+            rhs.ptr,
+            rhs.cs,
+            rhs.rs,
             0.0,
             beta,
             false,
@@ -155,27 +185,16 @@ fn row_max(row: &[f32]) -> f32 {
         .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m })
 }
 
-/// `P = softmax(q k^T * scale)` for one head, into `p` (`n x n`).
+/// `P = softmax(q k^T * scale)` for one head of `n` tokens and `d`
+/// channels, into `p` (`n x n`, row-major).
+///
+/// # Safety
+/// `q` and `k` must cover n x d elements at their strides.
 #[inline(always)]
-fn probabilities(q: &[f32], k: &[f32], n: usize, d: usize, scale: f32, p: &mut [f32]) {
+unsafe fn probabilities(q: Mat, k: Mat, n: usize, d: usize, scale: f32, p: &mut [f32]) {
     debug_assert_eq!(p.len(), n * n);
-    // SAFETY: q and k hold n x d row-major values (k^T is k read with
-    // column stride d and row stride 1); p holds n x n.
-    unsafe {
-        product(
-            n,
-            n,
-            d,
-            p.as_mut_ptr(),
-            q.as_ptr(),
-            1,
-            d as isize,
-            k.as_ptr(),
-            d as isize,
-            1,
-            scale,
-        )
-    };
+    // SAFETY: the caller's contract; p holds n x n.
+    unsafe { product(n, n, d, p.as_mut_ptr(), n, q, k.t(), scale) };
     for row in p.chunks_exact_mut(n) {
         let max = row_max(row);
         let mut acc = [0.0f32; LANES];
@@ -198,67 +217,82 @@ fn probabilities(q: &[f32], k: &[f32], n: usize, d: usize, scale: f32, p: &mut [
     }
 }
 
+/// One head: its operands, and where its outputs go (row stride `out_rs`).
+#[derive(Clone, Copy)]
+struct Head {
+    q: Mat,
+    k: Mat,
+    v: Mat,
+    /// The output gradient (backward only).
+    grad: Mat,
+    n: usize,
+    d: usize,
+    out_rs: usize,
+}
+
+impl Head {
+    /// The `i`-th (sample, head) pair of `[b, h, n, d]` tensors `q, k, v,
+    /// grad`, with the pair's indices.
+    fn at(
+        i: usize,
+        shape: [usize; 4],
+        [q, k, v, g]: [&Heads; 4],
+        out_rs: usize,
+    ) -> (usize, usize, Self) {
+        let (b, h) = (i / shape[1], i % shape[1]);
+        let head = Self {
+            q: q.head(b, h),
+            k: k.head(b, h),
+            v: v.head(b, h),
+            grad: g.head(b, h),
+            n: shape[2],
+            d: shape[3],
+            out_rs,
+        };
+        (b, h, head)
+    }
+}
+
+/// # Safety
+/// The operands must cover n x d elements at their strides, `out` n rows of
+/// d elements at row stride `out_rs` that no other task writes.
 #[inline(always)]
-fn forward_head(q: &[f32], k: &[f32], v: &[f32], n: usize, d: usize, out: &mut [MaybeUninit<f32>]) {
-    debug_assert_eq!(out.len(), n * d);
+unsafe fn forward_head(h: Head, out: *mut f32) {
+    let (n, d) = (h.n, h.d);
     let mut p = vec![0.0f32; n * n];
-    probabilities(q, k, n, d, 1.0 / (d as f32).sqrt(), &mut p);
-    // SAFETY: p is n x n and v n x d, row-major; out holds n x d.
-    unsafe {
-        product(
-            n,
-            d,
-            n,
-            out.as_mut_ptr().cast(),
-            p.as_ptr(),
-            1,
-            n as isize,
-            v.as_ptr(),
-            1,
-            d as isize,
-            1.0,
-        )
+    let p_mat = Mat {
+        ptr: p.as_ptr(),
+        rs: n as isize,
+        cs: 1,
     };
+    // SAFETY: the caller's contract; p is n x n.
+    unsafe {
+        probabilities(h.q, h.k, n, d, 1.0 / (d as f32).sqrt(), &mut p);
+        product(n, d, n, out, h.out_rs, p_mat, h.v, 1.0);
+    }
 }
 
-/// One head's inputs and gradient outputs in the backward pass.
-struct Head<'a> {
-    q: &'a [f32],
-    k: &'a [f32],
-    v: &'a [f32],
-    grad: &'a [f32],
-    dq: &'a mut [MaybeUninit<f32>],
-    dk: &'a mut [MaybeUninit<f32>],
-    dv: &'a mut [MaybeUninit<f32>],
-}
-
+/// # Safety
+/// As [`forward_head`], for each of `dq`, `dk` and `dv`.
 #[inline(always)]
-fn backward_head(h: Head<'_>, n: usize, d: usize) {
-    let Head {
-        q,
-        k,
-        v,
-        grad: g,
-        dq,
-        dk,
-        dv,
-    } = h;
-    debug_assert!(dq.len() == n * d && dk.len() == n * d && dv.len() == n * d);
+unsafe fn backward_head(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
+    let (n, d) = (h.n, h.d);
     let scale = 1.0 / (d as f32).sqrt();
-    let (ni, di) = (n as isize, d as isize);
     let mut p = vec![0.0f32; n * n];
     let mut ds = vec![0.0f32; n * n];
-    probabilities(q, k, n, d, scale, &mut p);
-    // SAFETY (all products): operands are the row-major n x d head slices
-    // and the n x n buffers above; a transpose swaps the two strides; the
-    // outputs hold n x d (dV, dQ, dK) or n x n (dP) elements.
+    let square = |buf: &[f32]| Mat {
+        ptr: buf.as_ptr(),
+        rs: n as isize,
+        cs: 1,
+    };
+    // SAFETY (all products): the caller's contract for the head operands
+    // and outputs; p and ds are n x n, row-major.
     unsafe {
+        probabilities(h.q, h.k, n, d, scale, &mut p);
         // dV = P^T dO
-        let dv = dv.as_mut_ptr().cast();
-        product(n, d, n, dv, p.as_ptr(), ni, 1, g.as_ptr(), 1, di, 1.0);
+        product(n, d, n, dv, h.out_rs, square(&p).t(), h.grad, 1.0);
         // dP = dO V^T
-        let dp = ds.as_mut_ptr();
-        product(n, n, d, dp, g.as_ptr(), 1, di, v.as_ptr(), di, 1, 1.0);
+        product(n, n, d, ds.as_mut_ptr(), n, h.grad, h.v.t(), 1.0);
     }
     // dS = P * (dP - rowsum(P * dP))
     for (p_row, ds_row) in p.chunks_exact(n).zip(ds.chunks_exact_mut(n)) {
@@ -269,43 +303,113 @@ fn backward_head(h: Head<'_>, n: usize, d: usize) {
     }
     unsafe {
         // dQ = dS K * scale, dK = dS^T Q * scale
-        let (dq, dk) = (dq.as_mut_ptr().cast(), dk.as_mut_ptr().cast());
-        product(n, d, n, dq, ds.as_ptr(), 1, ni, k.as_ptr(), 1, di, scale);
-        product(n, d, n, dk, ds.as_ptr(), ni, 1, q.as_ptr(), 1, di, scale);
+        product(n, d, n, dq, h.out_rs, square(&ds), h.k, scale);
+        product(n, d, n, dk, h.out_rs, square(&ds).t(), h.q, scale);
     }
 }
 
 /// One head's forward, compiled for AVX-512 and AVX2 + FMA besides the
 /// baseline (the softmax; gemm picks its own kernels) and picked at run time.
+///
+/// # Safety
+/// As [`forward_head`].
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
-fn forward_task(q: &[f32], k: &[f32], v: &[f32], n: usize, d: usize, out: &mut [MaybeUninit<f32>]) {
-    forward_head(q, k, v, n, d, out)
+unsafe fn forward_task(h: Head, out: *mut f32) {
+    unsafe { forward_head(h, out) }
 }
 
 /// One head's backward (same targets).
+///
+/// # Safety
+/// As [`backward_head`].
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
-fn backward_task<'a>(h: Head<'a>, n: usize, d: usize) {
-    backward_head(h, n, d)
+unsafe fn backward_task(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
+    unsafe { backward_head(h, dq, dk, dv) }
 }
 
-/// The `head`-sized slices of a contiguous f32 tensor.
-fn heads(t: &FloatTensor<Flex>, head: usize) -> Vec<&[f32]> {
-    t.as_slice::<f32>()
-        .expect("contiguous f32")
-        .chunks(head)
-        .collect()
+/// A `[b, h, n, d]` f32 tensor with unit channel stride and non-negative
+/// strides, as the kernels read it (a copy only when the layout is not).
+struct Heads {
+    tensor: FloatTensor<Flex>,
+    strides: [usize; 4],
+    offset: usize,
 }
 
-/// Whether the fused kernels apply: f32 tensors of one `[b, h, n, d]` shape
-/// with at least one token and one channel.
-fn fits(tensors: &[&FloatTensor<Flex>]) -> bool {
-    let shape = tensors[0].shape();
-    shape.num_dims() == 4
-        && shape[2] > 0
-        && shape[3] > 0
-        && tensors
-            .iter()
-            .all(|t| t.dtype() == DType::F32 && t.shape() == shape)
+impl Heads {
+    fn new(t: FloatTensor<Flex>) -> Self {
+        let readable = |t: &FloatTensor<Flex>| {
+            let s = t.layout().strides();
+            s.len() == 4 && s[3] == 1 && s.iter().all(|&x| x >= 0)
+        };
+        let tensor = if readable(&t) { t } else { t.to_contiguous() };
+        let s = tensor.layout().strides();
+        let strides = [s[0] as usize, s[1] as usize, s[2] as usize, 1];
+        let offset = tensor.layout().start_offset();
+        Self {
+            tensor,
+            strides,
+            offset,
+        }
+    }
+
+    /// Head `(b, h)` as an `n x d` matrix.
+    fn head(&self, b: usize, h: usize) -> Mat {
+        let data = self.tensor.storage::<f32>();
+        let start = self.offset + b * self.strides[0] + h * self.strides[1];
+        Mat {
+            // SAFETY: start is the in-bounds offset of the head's first
+            // element (the layout's own arithmetic).
+            ptr: unsafe { data.as_ptr().add(start) },
+            rs: self.strides[2] as isize,
+            cs: 1,
+        }
+    }
+}
+
+/// The output buffer of one `[b, h, n, d]` result, filled by one task per
+/// head in `[b, n, h, d]` order so that the model's head merge
+/// (`swap_dims(1, 2)` then `reshape([b, n, h * d])`) needs no copy.
+struct HeadsOut {
+    values: Vec<f32>,
+    shape: [usize; 4],
+}
+
+/// A raw pointer that tasks writing disjoint elements may share.
+#[derive(Clone, Copy)]
+struct SharedPtr(*mut f32);
+// SAFETY: every task writes its own heads' elements only (see `HeadsOut`).
+unsafe impl Send for SharedPtr {}
+unsafe impl Sync for SharedPtr {}
+
+impl HeadsOut {
+    fn new(shape: [usize; 4]) -> Self {
+        Self {
+            values: Vec::with_capacity(shape.iter().product()),
+            shape,
+        }
+    }
+
+    /// Where head `(b, h)`'s first row goes, and the row stride.
+    fn head(&self, base: SharedPtr, b: usize, h: usize) -> *mut f32 {
+        let [_, heads, n, d] = self.shape;
+        // SAFETY: within the allocation of b * n * heads * d elements.
+        unsafe { base.0.add(b * n * heads * d + h * d) }
+    }
+
+    fn row_stride(&self) -> usize {
+        self.shape[1] * self.shape[3]
+    }
+
+    /// The `[b, h, n, d]` view of the filled buffer.
+    ///
+    /// # Safety
+    /// Every head must have been written.
+    unsafe fn finish(self) -> FloatTensor<Flex> {
+        let [b, h, n, d] = self.shape;
+        // SAFETY: the caller's contract.
+        let merged = unsafe { assume_filled(self.values, Shape::new([b, n, h, d])) };
+        merged.transpose(1, 2)
+    }
 }
 
 impl AttentionOps for Flex {
@@ -317,24 +421,21 @@ impl AttentionOps for Flex {
         if !fits(&[&q, &k, &v]) {
             return Flex::attention(q, k, v, None, None, AttentionModuleOptions::default());
         }
-        let shape = q.shape();
-        let (n, d) = (shape[2], shape[3]);
-        let (q, k, v) = (contiguous(q), contiguous(k), contiguous(v));
-        let head = n * d;
-        let (qs, ks, vs) = (
-            q.as_slice::<f32>().expect("contiguous f32"),
-            k.as_slice::<f32>().expect("contiguous f32"),
-            v.as_slice::<f32>().expect("contiguous f32"),
-        );
-        // SAFETY: one task per head, each writing its whole n x d output.
-        unsafe {
-            filled_by(shape, |out| {
-                out.par_chunks_mut(head)
-                    .zip(qs.par_chunks(head))
-                    .zip(ks.par_chunks(head).zip(vs.par_chunks(head)))
-                    .for_each(|((o, q), (k, v))| forward_task(q, k, v, n, d, o))
-            })
-        }
+        let s = q.shape();
+        let shape = [s[0], s[1], s[2], s[3]];
+        let (q, k, v) = (Heads::new(q), Heads::new(k), Heads::new(v));
+        let mut out = HeadsOut::new(shape);
+        let base = SharedPtr(out.values.as_mut_ptr());
+        let out_rs = out.row_stride();
+        (0..shape[0] * shape[1]).into_par_iter().for_each(|i| {
+            // (the forward has no gradient: q stands in)
+            let (b, h, head) = Head::at(i, shape, [&q, &k, &v, &q], out_rs);
+            // SAFETY: the heads cover n x d elements at their strides (the
+            // tensors' layouts) and each task writes its own head of `out`.
+            unsafe { forward_task(head, out.head(base, b, h)) }
+        });
+        // SAFETY: every (b, h) head was written above.
+        unsafe { out.finish() }
     }
 
     fn attention_fused_backward(
@@ -346,56 +447,39 @@ impl AttentionOps for Flex {
         if !fits(&[&q, &k, &v, &grad]) {
             return decomposed_backward::<Flex>(q, k, v, grad);
         }
-        let shape = q.shape();
-        let (n, d) = (shape[2], shape[3]);
-        let (q, k, v, grad) = (
-            contiguous(q),
-            contiguous(k),
-            contiguous(v),
-            contiguous(grad),
+        let s = q.shape();
+        let shape = [s[0], s[1], s[2], s[3]];
+        let (q, k, v, g) = (
+            Heads::new(q),
+            Heads::new(k),
+            Heads::new(v),
+            Heads::new(grad),
         );
-        let head = n * d;
-        let (qs, ks, vs, gs) = (
-            heads(&q, head),
-            heads(&k, head),
-            heads(&v, head),
-            heads(&grad, head),
+        let (mut dq, mut dk, mut dv) = (
+            HeadsOut::new(shape),
+            HeadsOut::new(shape),
+            HeadsOut::new(shape),
         );
-        let len = shape.num_elements();
-        let (mut dq, mut dk, mut dv): (Vec<f32>, Vec<f32>, Vec<f32>) = (
-            Vec::with_capacity(len),
-            Vec::with_capacity(len),
-            Vec::with_capacity(len),
+        let bases = (
+            SharedPtr(dq.values.as_mut_ptr()),
+            SharedPtr(dk.values.as_mut_ptr()),
+            SharedPtr(dv.values.as_mut_ptr()),
         );
-        dq.spare_capacity_mut()[..len]
-            .par_chunks_mut(head)
-            .zip(dk.spare_capacity_mut()[..len].par_chunks_mut(head))
-            .zip(dv.spare_capacity_mut()[..len].par_chunks_mut(head))
-            .enumerate()
-            .for_each(|(i, ((dq, dk), dv))| {
-                let (q, k, v, grad) = (qs[i], ks[i], vs[i], gs[i]);
+        let out_rs = dq.row_stride();
+        (0..shape[0] * shape[1]).into_par_iter().for_each(|i| {
+            let (b, h, head) = Head::at(i, shape, [&q, &k, &v, &g], out_rs);
+            // SAFETY: as in the forward, for each of the three outputs.
+            unsafe {
                 backward_task(
-                    Head {
-                        q,
-                        k,
-                        v,
-                        grad,
-                        dq,
-                        dk,
-                        dv,
-                    },
-                    n,
-                    d,
+                    head,
+                    dq.head(bases.0, b, h),
+                    dk.head(bases.1, b, h),
+                    dv.head(bases.2, b, h),
                 )
-            });
-        // SAFETY: one task per head wrote its whole n x d slice of each.
-        unsafe {
-            (
-                assume_filled(dq, shape.clone()),
-                assume_filled(dk, shape.clone()),
-                assume_filled(dv, shape),
-            )
-        }
+            }
+        });
+        // SAFETY: every head of each was written above.
+        unsafe { (dq.finish(), dk.finish(), dv.finish()) }
     }
 }
 
@@ -491,9 +575,12 @@ mod tests {
         );
         let diff = max_diff(ours.clone(), theirs.clone());
         assert!(diff < 1e-5, "forward differs by {diff}");
-        let w = Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device);
-        let g1 = (ours * w.clone()).sum().backward();
-        let g2 = (theirs * w).sum().backward();
+        // The loss reads the output through the model's head merge, so the
+        // gradient reaches the kernel as a strided view.
+        let w = Tensor::<3>::random([2, 37, 24], Distribution::Normal(0.0, 1.0), &device);
+        let merge = |t: Tensor<4>| t.swap_dims(1, 2).reshape([2, 37, 24]);
+        let g1 = (merge(ours) * w.clone()).sum().backward();
+        let g2 = (merge(theirs) * w).sum().backward();
         for (name, x) in [("q", q), ("k", k), ("v", v)] {
             let diff = max_diff(x.grad(&g1).expect("grad"), x.grad(&g2).expect("grad"));
             assert!(diff < 1e-4, "{name} gradient differs by {diff}");
