@@ -389,7 +389,7 @@ impl HeadsOut {
         }
     }
 
-    /// Where head `(b, h)`'s first row goes, and the row stride.
+    /// Where head `(b, h)`'s first row goes (rows [`Self::row_stride`] apart).
     fn head(&self, base: SharedPtr, b: usize, h: usize) -> *mut f32 {
         let [_, heads, n, d] = self.shape;
         // SAFETY: within the allocation of b * n * heads * d elements.
