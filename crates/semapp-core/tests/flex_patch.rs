@@ -45,6 +45,24 @@ fn large_row_broadcast_add_matches_the_elementwise_sum() {
 }
 
 #[test]
+fn large_per_channel_broadcast_matches_the_elementwise_formula() {
+    // A batch-norm-like `[b, c, h, w]` against `[1, c, 1, 1]` (294,912
+    // elements), with the broadcast operand on either side.
+    let (b, c, hw) = (8, 16, 48 * 48);
+    let x = values(b * c * hw, 7);
+    let scale = values(c, 8);
+    let per_channel = || tensor(scale.clone(), [1, c, 1, 1]);
+    let big = || tensor(x.clone(), [b, c, 48, 48]);
+    let times = read(big() * per_channel());
+    let minus = read(per_channel() - big());
+    for (i, &v) in x.iter().enumerate() {
+        let s = scale[(i / hw) % c];
+        assert_eq!(times[i], v * s, "mul, element {i}");
+        assert_eq!(minus[i], s - v, "reversed sub, element {i}");
+    }
+}
+
+#[test]
 fn large_unary_scalar_and_same_shape_ops_match_their_scalar_formulas() {
     let x = values(ROWS * COLS, 3);
     let y = values(ROWS * COLS, 4);
