@@ -30,7 +30,7 @@ use burn::tensor::{DType, Shape};
 use multiversion::multiversion;
 use rayon::prelude::*;
 
-use super::flex_kernels::{assume_filled, lane_sum2, LANES};
+use super::extension::{assume_filled, backward3, lane_sum2, LANES};
 
 use super::gelu::exp_nonpos;
 
@@ -496,18 +496,13 @@ impl<B: Backend + AttentionOps> Backward<B, 3> for AttentionBackward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let [node_q, node_k, node_v] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
-        let (q_id, k_id, v_id) = ops.state;
-        let q = checkpointer.retrieve_node_output(q_id);
-        let k = checkpointer.retrieve_node_output(k_id);
-        let v = checkpointer.retrieve_node_output(v_id);
-        let (dq, dk, dv) = B::attention_fused_backward(q, k, v, grad);
-        for (node, g) in [(node_q, dq), (node_k, dk), (node_v, dv)] {
-            if let Some(node) = node {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        backward3::<B, _>(ops, grads, |(q_id, k_id, v_id), grad| {
+            let q = checkpointer.retrieve_node_output(q_id);
+            let k = checkpointer.retrieve_node_output(k_id);
+            let v = checkpointer.retrieve_node_output(v_id);
+            let (dq, dk, dv) = B::attention_fused_backward(q, k, v, grad);
+            [dq, dk, dv]
+        });
     }
 }
 

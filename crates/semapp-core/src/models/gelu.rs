@@ -23,7 +23,7 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-use super::flex_kernels::{contiguous, filled_by};
+use super::extension::{contiguous, filled_by};
 
 /// GELU as a backend operation with its own backward.
 #[backend_extension(Flex, Autodiff)]

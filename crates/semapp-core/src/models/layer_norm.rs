@@ -26,7 +26,7 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-use super::flex_kernels::{contiguous, filled_by, lane_sum2, lane_sum3};
+use super::extension::{backward3, contiguous, filled_by, lane_sum2, lane_sum3};
 
 /// LayerNorm over the last dimension as a backend operation with its own
 /// backward.
@@ -294,17 +294,12 @@ impl<B: Backend + LayerNormOps> Backward<B, 3> for LayerNormBackward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let [node_x, node_gamma, node_beta] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
-        let (x_id, gamma_id, epsilon) = ops.state;
-        let x = checkpointer.retrieve_node_output(x_id);
-        let gamma = checkpointer.retrieve_node_output(gamma_id);
-        let (dx, d_gamma, d_beta) = B::layer_norm_fused_backward(x, gamma, grad, epsilon);
-        for (node, g) in [(node_x, dx), (node_gamma, d_gamma), (node_beta, d_beta)] {
-            if let Some(node) = node {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        backward3::<B, _>(ops, grads, |(x_id, gamma_id, epsilon), grad| {
+            let x = checkpointer.retrieve_node_output(x_id);
+            let gamma = checkpointer.retrieve_node_output(gamma_id);
+            let (dx, d_gamma, d_beta) = B::layer_norm_fused_backward(x, gamma, grad, epsilon);
+            [dx, d_gamma, d_beta]
+        });
     }
 }
 

@@ -1,11 +1,32 @@
-//! Buffers for the flex kernels of the backend extensions (`gelu`,
-//! `layer_norm`, `attention`).
+//! Helpers shared by the backend extensions (`gelu`, `layer_norm`,
+//! `attention`): buffers and sums for their flex kernels, and the
+//! bookkeeping of their autodiff steps.
 
 use std::mem::MaybeUninit;
 
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::Ops;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::Flex;
+use burn::backend::{Backend, Flex};
 use burn::tensor::{Shape, TensorData};
+
+/// The body of a three-input op's backward step: takes the output's
+/// gradient, lets `input_grads` turn it (with the step's state) into the
+/// gradients of the three inputs, in parent order, and registers those of
+/// the inputs that are tracked.
+pub(crate) fn backward3<B: Backend, S>(
+    ops: Ops<S, 3>,
+    grads: &mut Gradients,
+    input_grads: impl FnOnce(S, FloatTensor<B>) -> [FloatTensor<B>; 3],
+) {
+    let grad = grads.consume::<B>(&ops.node);
+    let values = input_grads(ops.state, grad);
+    for (node, g) in ops.parents.into_iter().zip(values) {
+        if let Some(node) = node {
+            grads.register::<B>(node.id, g);
+        }
+    }
+}
 
 /// `t` itself if its f32 values are one contiguous run from offset 0, else
 /// a contiguous copy.
