@@ -1,6 +1,7 @@
 //! The patched paths of vendor/burn-flex (vendor/README.md) against plain
-//! Rust references: products into uninitialised buffers, and elementwise
-//! ops that split over the thread pool above 256 Ki elements.
+//! Rust references: products into uninitialised buffers, batched products
+//! folded into one, and elementwise ops that split over the thread pool
+//! above 256 Ki elements.
 
 use burn::prelude::*;
 
@@ -110,4 +111,61 @@ fn matrix_products_fill_every_output_element() {
     // An empty inner dimension is a sum of nothing.
     let empty = read(tensor(vec![], [3, 0]).matmul(tensor(vec![], [0, 4])));
     assert_eq!(empty, vec![0.0; 12]);
+}
+
+/// `a [batch, m, k] x b [k, n]` computed by hand, batch by batch.
+fn batched_reference(a: &[f32], b: &[f32], batch: usize, m: usize, k: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0.0; batch * m * n];
+    for s in 0..batch {
+        for i in 0..m {
+            for j in 0..n {
+                out[(s * m + i) * n + j] =
+                    (0..k).map(|t| a[(s * m + i) * k + t] * b[t * n + j]).sum();
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn products_with_a_shared_right_operand_match_per_batch_products() {
+    // A `linear`-shaped product (the weight broadcast over two batch dims),
+    // whose batches fold into the rows of one product, and left operands
+    // whose batches do not follow at the row stride (a transposed view, a
+    // row slice, swapped last dims), which keep the per-batch loop.
+    let (m, k, n) = (65, 24, 40);
+    let b = values(k * n, 9);
+    let rhs = || tensor(b.clone(), [k, n]);
+    let check = |name: &str, lhs: Tensor<3>| {
+        let [batch, rows, depth] = lhs.dims();
+        let a = read(lhs.clone());
+        let want = batched_reference(&a, &b, batch, rows, depth, n);
+        let got = read(lhs.matmul(rhs().unsqueeze::<3>()));
+        assert_eq!(got.len(), want.len(), "{name}");
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert!((g - w).abs() < 1e-4, "{name}, element {i}: {g} vs {w}");
+        }
+    };
+    let a = values(6 * m * k, 10);
+    let contiguous = tensor(a.clone(), [6, m, k]);
+    check("contiguous", contiguous.clone());
+    let got4 = read(
+        contiguous
+            .clone()
+            .reshape([2, 3, m, k])
+            .matmul(rhs().unsqueeze::<4>()),
+    );
+    let want = batched_reference(&a, &b, 6, m, k, n);
+    for (i, (g, w)) in got4.iter().zip(&want).enumerate() {
+        assert!((g - w).abs() < 1e-4, "rank 4, element {i}: {g} vs {w}");
+    }
+    check(
+        "transposed batches",
+        tensor(a.clone(), [m, 6, k]).swap_dims(0, 1),
+    );
+    check("row slice", contiguous.clone().narrow(1, 1, m - 2));
+    check(
+        "swapped last dims",
+        tensor(values(6 * m * k, 11), [6, k, m]).swap_dims(1, 2),
+    );
 }
