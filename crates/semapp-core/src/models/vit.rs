@@ -385,12 +385,32 @@ impl Vit {
         unpatchify(x, self.patch, self.grid, self.out_channels)
     }
 
+    /// The patch-embedding convolution (kernel = stride = patch) as the
+    /// product it is: each patch's `C * p * p` values, in the kernel's
+    /// `(C, kh, kw)` order, times the kernel reshaped to `[C * p * p, D]`.
+    /// The same numbers as `self.patch_embed.forward` (up to summation
+    /// order), but one large matrix product on every backend instead of a
+    /// strided convolution and its weight-gradient convolution; the module
+    /// keeps its `Conv2d`, so checkpoints are unchanged. `[B, L, D]`.
+    fn embed_patches(&self, x: Tensor<4>) -> Tensor<3> {
+        let [b, c, h, w] = x.dims();
+        let p = self.patch;
+        let (gh, gw) = (h / p, w / p);
+        let rows = x
+            .reshape([b, c, gh, p, gw, p])
+            .permute([0, 2, 4, 1, 3, 5])
+            .reshape([b, gh * gw, c * p * p]);
+        let kernel = self.patch_embed.weight.val(); // [D, C, p, p]
+        let d = kernel.dims()[0];
+        let weight = kernel.reshape([d, c * p * p]).transpose();
+        let bias = self.patch_embed.bias.as_ref().map(|b| b.val());
+        linear(rows, weight, bias)
+    }
+
     fn encode(&self, x: Tensor<4>, mask: Option<&PatchMask>) -> Tensor<3> {
         let device = x.device();
-        let x = self.patch_embed.forward(x); // [B, D, g, g]
-        let [b, d, _, _] = x.dims();
-        let l = self.grid * self.grid;
-        let x = x.reshape([b, d, l]).swap_dims(1, 2); // [B, L, D]
+        let x = self.embed_patches(x); // [B, L, D]
+        let [b, l, d] = x.dims();
         let pos = self.pos_embed.clone();
         let x = x + pos.clone().narrow(1, 1, l);
         let x = match mask {
@@ -470,4 +490,51 @@ pub fn unpatchify(x: Tensor<3>, p: usize, grid: usize, c: usize) -> Tensor<4> {
 /// are the same on every backend).
 pub fn mask_rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed ^ 0x6d61_736b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `embed_patches` is the patch-embedding convolution: same output and
+    /// same kernel and bias gradients as `Conv2d::forward` (non-square
+    /// input, several channels, on the autodiff backend).
+    #[test]
+    fn patch_embedding_is_the_convolution() {
+        let device = Device::flex().autodiff();
+        let cfg = VitConfig::preset(VitPreset::Tiny, 3, 1, 16, 4);
+        let net = cfg.init(&device).unwrap();
+        let x = Tensor::<4>::random([2, 3, 16, 12], Distribution::Uniform(-1.0, 1.0), &device);
+        let ours = net.embed_patches(x.clone()); // [B, L, D]
+        let conv = net.patch_embed.forward(x); // [B, D, 4, 3]
+        let [b, d, gh, gw] = conv.dims();
+        let conv = conv.reshape([b, d, gh * gw]).swap_dims(1, 2);
+        let diff = (ours.clone() - conv.clone())
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(diff < 1e-5, "forward differs by {diff}");
+
+        // A fixed, non-uniform upstream gradient through both.
+        let g = Tensor::<3>::random(ours.dims(), Distribution::Uniform(-1.0, 1.0), &device);
+        let grads_ours = (ours * g.clone()).sum().backward();
+        let grads_conv = (conv * g).sum().backward();
+        let weight = &net.patch_embed.weight;
+        let bias = net.patch_embed.bias.as_ref().unwrap();
+        for (name, a, b) in [
+            (
+                "kernel",
+                weight.grad(&grads_ours).unwrap().flatten::<1>(0, 3),
+                weight.grad(&grads_conv).unwrap().flatten::<1>(0, 3),
+            ),
+            (
+                "bias",
+                bias.grad(&grads_ours).unwrap(),
+                bias.grad(&grads_conv).unwrap(),
+            ),
+        ] {
+            let diff = (a - b).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-4, "{name} gradient differs by {diff}");
+        }
+    }
 }
