@@ -169,3 +169,50 @@ fn products_with_a_shared_right_operand_match_per_batch_products() {
         tensor(values(6 * m * k, 11), [6, k, m]).swap_dims(1, 2),
     );
 }
+
+#[test]
+fn deep_products_split_over_the_inner_dimension_match_the_formula() {
+    // Weight-gradient shapes: k far above m and n (split into per-thread
+    // ranges of k, summed afterwards), with a transposed left operand as
+    // `x^T dy` has, and k not a multiple of the part count (7.4 M
+    // multiply-adds: above flex's threshold for threaded products).
+    let (m, n, k) = (64, 48, 2401);
+    let a = values(k * m, 12); // stored [k, m]
+    let b = values(k * n, 13);
+    let lhs = tensor(a.clone(), [k, m]).swap_dims(0, 1);
+    let got = read(lhs.matmul(tensor(b.clone(), [k, n])));
+    for i in 0..m {
+        for j in 0..n {
+            let want: f64 = (0..k)
+                .map(|t| a[t * m + i] as f64 * b[t * n + j] as f64)
+                .sum();
+            let g = got[i * n + j] as f64;
+            assert!((g - want).abs() < 1e-3, "({i}, {j}): {g} vs {want}");
+        }
+    }
+}
+
+#[test]
+fn large_first_dim_sums_split_by_columns_match_row_order_sums() {
+    // `[rows, d]` summed over rows (a bias gradient) with d not a multiple
+    // of the 16-column split, contiguous and as a column slice of a wider
+    // tensor: every column is summed in row order, so the sums are exact.
+    let (rows, width, d) = (2080, 300, 200);
+    let x = values(rows * width, 14);
+    let sliced = tensor(x.clone(), [rows, width]).narrow(1, 10, d);
+    let contiguous: Vec<f32> = (0..rows)
+        .flat_map(|r| x[r * width + 10..r * width + 10 + d].to_vec())
+        .collect();
+    let mut want = vec![0.0f32; d];
+    for r in 0..rows {
+        for c in 0..d {
+            want[c] += contiguous[r * d + c];
+        }
+    }
+    assert_eq!(read(sliced.sum_dim(0)), want, "column slice");
+    assert_eq!(
+        read(tensor(contiguous, [rows, d]).sum_dim(0)),
+        want,
+        "contiguous"
+    );
+}
