@@ -1,0 +1,206 @@
+//! The `gemm` crate alone on semapp2 tiny's matrix-product shapes (batch 32
+//! of 65 tokens = 2080 rows): GFLOP/s of one product on two threads (gemm's
+//! own threading) and on one, of 32 per-sample products over the pool (how
+//! flex ran `linear` before it folded batches), and of a deep product split
+//! into two halves of its inner dimension (how flex runs weight gradients
+//! now). Best of 30 runs each; see docs/performance.md.
+//!
+//! ```sh
+//! cargo run --release -p semapp-core --example gemm_shapes
+//! ```
+
+use std::time::Instant;
+
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// `[m, k]` (stored transposed as `[k, m]` when `lhs_t`) times `[k, n]`.
+struct Shape {
+    name: &'static str,
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs_t: bool,
+}
+
+const SHAPES: [Shape; 8] = [
+    Shape {
+        name: "qkv part, forward",
+        m: 2080,
+        n: 192,
+        k: 192,
+        lhs_t: false,
+    },
+    Shape {
+        name: "fc1, forward",
+        m: 2080,
+        n: 768,
+        k: 192,
+        lhs_t: false,
+    },
+    Shape {
+        name: "fc2, forward",
+        m: 2080,
+        n: 192,
+        k: 768,
+        lhs_t: false,
+    },
+    Shape {
+        name: "patch embedding",
+        m: 2048,
+        n: 192,
+        k: 832,
+        lhs_t: false,
+    },
+    Shape {
+        name: "qkv part, dW",
+        m: 192,
+        n: 192,
+        k: 2080,
+        lhs_t: true,
+    },
+    Shape {
+        name: "fc1, dW",
+        m: 192,
+        n: 768,
+        k: 2080,
+        lhs_t: true,
+    },
+    Shape {
+        name: "fc2, dW",
+        m: 768,
+        n: 192,
+        k: 2080,
+        lhs_t: true,
+    },
+    Shape {
+        name: "decoder fc1, dW",
+        m: 128,
+        n: 512,
+        k: 2080,
+        lhs_t: true,
+    },
+];
+
+fn best_gflops(flops: usize, mut f: impl FnMut()) -> f64 {
+    let mut best = f64::MAX;
+    for _ in 0..30 {
+        let t = Instant::now();
+        f();
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    flops as f64 / best / 1e9
+}
+
+/// One product `c = a b` of `k` inner steps starting at `k0`.
+///
+/// # Safety
+/// `c` holds `m * n` values; `a` and `b` hold the shape's operands.
+unsafe fn product(
+    s: &Shape,
+    c: *mut f32,
+    a: &[f32],
+    b: &[f32],
+    k0: usize,
+    k: usize,
+    par: Parallelism,
+) {
+    let (a_cs, a_rs) = if s.lhs_t {
+        (s.m as isize, 1)
+    } else {
+        (1, s.k as isize)
+    };
+    unsafe {
+        gemm::gemm(
+            s.m,
+            s.n,
+            k,
+            c,
+            1,
+            s.n as isize,
+            false,
+            a.as_ptr().offset(k0 as isize * a_cs),
+            a_cs,
+            a_rs,
+            b.as_ptr().add(k0 * s.n),
+            1,
+            s.n as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+fn main() {
+    let threads = 2;
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .expect("thread pool");
+    println!(
+        "{:20} {:>5} {:>4} {:>5}  {:>9} {:>9} {:>9} {:>9}",
+        "shape", "m", "n", "k", "2 threads", "1 thread", "per-batch", "split-k"
+    );
+    for s in &SHAPES {
+        let (m, n, k) = (s.m, s.n, s.k);
+        let flops = 2 * m * n * k;
+        let a = vec![0.5f32; m * k];
+        let b = vec![0.25f32; k * n];
+        let mut c = vec![0.0f32; m * n];
+        let mut run = |par| {
+            best_gflops(flops, || unsafe {
+                product(s, c.as_mut_ptr(), &a, &b, 0, k, par)
+            })
+        };
+        let (two, one) = (run(Parallelism::Rayon(threads)), run(Parallelism::None));
+        let extra = if s.lhs_t {
+            // Halves of k on the two threads, then their sum.
+            let mut c1 = vec![0.0f32; m * n];
+            let h = k / 2;
+            let split = best_gflops(flops, || {
+                rayon::join(
+                    || unsafe { product(s, c.as_mut_ptr(), &a, &b, 0, h, Parallelism::None) },
+                    || unsafe { product(s, c1.as_mut_ptr(), &a, &b, h, k - h, Parallelism::None) },
+                );
+                c.par_chunks_mut(16 << 10)
+                    .zip(c1.par_chunks(16 << 10))
+                    .for_each(|(x, y)| x.iter_mut().zip(y).for_each(|(x, y)| *x += y));
+            });
+            format!("{:>9} {split:9.1}", "")
+        } else {
+            // 32 products of 65 rows against the shared right operand.
+            let rows = m / 32;
+            let per = best_gflops(flops / m * 32 * rows, || {
+                c.par_chunks_mut(rows * n).enumerate().for_each(|(i, cc)| {
+                    let sub = Shape {
+                        name: "",
+                        m: rows,
+                        n,
+                        k,
+                        lhs_t: false,
+                    };
+                    unsafe {
+                        product(
+                            &sub,
+                            cc.as_mut_ptr(),
+                            &a[i * rows * k..],
+                            &b,
+                            0,
+                            k,
+                            Parallelism::None,
+                        )
+                    }
+                })
+            });
+            format!("{per:9.1}")
+        };
+        println!(
+            "{:20} {m:5} {n:4} {k:5}  {two:9.1} {one:9.1} {extra}",
+            s.name
+        );
+    }
+}
