@@ -9,66 +9,121 @@
 //! On flex this module runs each (sample, head) pair as one task on the rayon
 //! pool: `S = Q K^T / sqrt(d)`, the softmax in place, `O = P V`, with the
 //! products through `gemm` on the 65 x 65 score matrix, which stays in cache.
-//! The backward recomputes `P` rather than storing it. The heads are read in
-//! place through their strides (the model's head split is a `swap_dims`
-//! view) and results are written in `[batch, tokens, heads, head_dim]`
-//! order and returned as the permuted view, so neither the split nor the
-//! merge copies. Every other backend keeps burn's `attention`.
+//! The backward recomputes `P` rather than storing it. The op takes the
+//! fused projection `qkv` itself, `[batch, tokens, 3, heads, head_dim]` (a
+//! view of the qkv `linear`'s output), reads each head in place through its
+//! strides, writes the result in `[batch, tokens, heads, head_dim]` order
+//! (the model's head merge is then a free reshape) and the backward writes
+//! the three gradients into one `qkv`-shaped buffer: no split, merge or
+//! gradient concatenation copies, and one projection product each way
+//! instead of three. Every other backend splits `qkv` and keeps burn's
+//! `attention`.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{unary, Backward, Ops, OpsKind};
 use burn::backend::autodiff::NodeId;
-use burn::backend::ops::ModuleOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, TensorMetadata};
 use burn::prelude::*;
 use burn::tensor::module::attention as burn_attention;
 use burn::tensor::ops::AttentionModuleOptions;
-use burn::tensor::{DType, Shape};
+use burn::tensor::{DType, Shape, Slice};
 use multiversion::multiversion;
 use rayon::prelude::*;
 
-use super::extension::{assume_filled, backward3, lane_sum2, LANES};
+use super::extension::{assume_filled, lane_sum2, LANES};
 
 use super::gelu::exp_nonpos;
 
-/// Unmasked scaled dot-product attention over `[batch, heads, tokens,
-/// head_dim]` as a backend operation with its own backward.
+/// Unmasked scaled dot-product attention of a packed projection `qkv`,
+/// `[batch, tokens, 3, heads, head_dim]` (q, k, v along dim 2), to
+/// `[batch, tokens, heads, head_dim]`, as a backend operation with its own
+/// backward.
 #[backend_extension(Flex, Autodiff)]
 pub trait AttentionOps: Backend {
-    fn attention_fused(
-        q: FloatTensor<Self>,
-        k: FloatTensor<Self>,
-        v: FloatTensor<Self>,
-    ) -> FloatTensor<Self> {
-        Self::attention(q, k, v, None, None, AttentionModuleOptions::default())
+    fn attention_packed(qkv: FloatTensor<Self>) -> FloatTensor<Self> {
+        packed_by_primitives::<Self>(qkv)
     }
 
-    /// Gradients with respect to `q`, `k` and `v` of
-    /// `sum(grad * attention(q, k, v))`.
-    fn attention_fused_backward(
-        q: FloatTensor<Self>,
-        k: FloatTensor<Self>,
-        v: FloatTensor<Self>,
+    /// The gradient with respect to `qkv` of `sum(grad * attention(qkv))`.
+    fn attention_packed_backward(
+        qkv: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        decomposed_backward::<Self>(q, k, v, grad)
+    ) -> FloatTensor<Self> {
+        packed_backward_by_primitives::<Self>(qkv, grad)
     }
 }
 
-/// `softmax(q k^T / sqrt(head_dim)) v` on any device; fused on flex.
-pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
-    if q.dtype() == DType::F32 && q.device() == Device::flex() {
-        Tensor::from_dispatch(<Dispatch as AttentionOps>::attention_fused(
-            q.into_dispatch(),
-            k.into_dispatch(),
-            v.into_dispatch(),
+/// [`AttentionOps::attention_packed`] from burn's primitive ops.
+fn packed_by_primitives<B: Backend>(qkv: FloatTensor<B>) -> FloatTensor<B> {
+    let [q, k, v] = split_packed::<B>(qkv);
+    let out = B::attention(q, k, v, None, None, AttentionModuleOptions::default());
+    B::float_swap_dims(out, 1, 2)
+}
+
+/// [`AttentionOps::attention_packed_backward`] from burn's primitive ops.
+fn packed_backward_by_primitives<B: Backend>(
+    qkv: FloatTensor<B>,
+    grad: FloatTensor<B>,
+) -> FloatTensor<B> {
+    let [q, k, v] = split_packed::<B>(qkv);
+    let (dq, dk, dv) = decomposed_backward::<B>(q, k, v, B::float_swap_dims(grad, 1, 2));
+    // [b, h, n, d] each -> [b, n, 1, h, d], concatenated along dim 2.
+    let pack = |t: FloatTensor<B>| {
+        let t = B::float_swap_dims(t, 1, 2);
+        let s = t.shape();
+        B::float_reshape(t, Shape::new([s[0], s[1], 1, s[2], s[3]]))
+    };
+    B::float_cat(vec![pack(dq), pack(dk), pack(dv)], 2)
+}
+
+/// `q, k, v` as `[b, h, n, d]` views of a packed `[b, n, 3, h, d]` tensor.
+fn split_packed<B: Backend>(qkv: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+    let s = qkv.shape();
+    let (b, n, h, d) = (s[0], s[1], s[3], s[4]);
+    [0, 1, 2].map(|i| {
+        let all = || Slice::from(..);
+        let part = B::float_slice(
+            qkv.clone(),
+            &[all(), all(), Slice::from(i..i + 1), all(), all()],
+        );
+        B::float_swap_dims(B::float_reshape(part, Shape::new([b, n, h, d])), 1, 2)
+    })
+}
+
+/// `softmax(q k^T / sqrt(head_dim)) v` of a packed projection
+/// `[batch, tokens, 3, heads, head_dim]` on any device, to `[batch, tokens,
+/// heads, head_dim]`; fused on flex.
+pub fn attention(qkv: Tensor<5>) -> Tensor<4> {
+    if qkv.dtype() == DType::F32 && qkv.device() == Device::flex() {
+        Tensor::from_dispatch(<Dispatch as AttentionOps>::attention_packed(
+            qkv.into_dispatch(),
         ))
     } else {
-        burn_attention(q, k, v, None, None, AttentionModuleOptions::default())
+        burn_packed(qkv)
     }
+}
+
+/// [`attention`] from burn's tensor ops (and their autodiff).
+fn burn_packed(qkv: Tensor<5>) -> Tensor<4> {
+    let [b, n, _, h, d] = qkv.dims();
+    let part = |i: usize| {
+        qkv.clone()
+            .narrow(2, i, 1)
+            .reshape([b, n, h, d])
+            .swap_dims(1, 2)
+    };
+    burn_attention(
+        part(0),
+        part(1),
+        part(2),
+        None,
+        None,
+        AttentionModuleOptions::default(),
+    )
+    .swap_dims(1, 2)
 }
 
 /// The same gradients from burn's primitive ops (backends without a kernel).
@@ -94,16 +149,19 @@ fn decomposed_backward<B: Backend>(
     (dq, dk, dv)
 }
 
-/// Whether the fused kernels apply: f32 tensors of one `[b, h, n, d]` shape
-/// with at least one token and one channel.
-fn fits(tensors: &[&FloatTensor<Flex>]) -> bool {
-    let shape = tensors[0].shape();
-    shape.num_dims() == 4
-        && shape[2] > 0
-        && shape[3] > 0
-        && tensors
-            .iter()
-            .all(|t| t.dtype() == DType::F32 && t.shape() == shape)
+/// Whether the fused kernels apply: an f32 `[b, n, 3, h, d]` projection with
+/// at least one token and one channel (and, for the backward, an f32
+/// `[b, n, h, d]` gradient).
+fn fits(qkv: &FloatTensor<Flex>, grad: Option<&FloatTensor<Flex>>) -> bool {
+    let s = qkv.shape();
+    s.num_dims() == 5
+        && s[2] == 3
+        && s[1] > 0
+        && s[4] > 0
+        && qkv.dtype() == DType::F32
+        && grad.is_none_or(|g| {
+            g.dtype() == DType::F32 && g.shape().as_slice() == [s[0], s[1], s[3], s[4]]
+        })
 }
 
 /// A strided matrix operand: `ptr[i * rs + j * cs]`.
@@ -327,51 +385,76 @@ unsafe fn backward_task(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
     unsafe { backward_head(h, dq, dk, dv) }
 }
 
-/// A `[b, h, n, d]` f32 tensor with unit channel stride and non-negative
-/// strides, as the kernels read it (a copy only when the layout is not).
+/// `t` itself if its last dim has unit stride and no stride is negative
+/// (the kernels read it in place), else a contiguous copy.
+fn readable(t: FloatTensor<Flex>) -> FloatTensor<Flex> {
+    let s = t.layout().strides();
+    if s.last() == Some(&1) && s.iter().all(|&x| x >= 0) {
+        t
+    } else {
+        t.to_contiguous()
+    }
+}
+
+/// The heads of one operand as the kernels read them: head `(b, h)` is an
+/// `n x d` matrix at `offset + b * b_stride + h * h_stride`, rows
+/// `row_stride` apart, unit channel stride.
 struct Heads {
     tensor: FloatTensor<Flex>,
-    strides: [usize; 4],
     offset: usize,
+    b_stride: usize,
+    h_stride: usize,
+    row_stride: usize,
 }
 
 impl Heads {
-    fn new(t: FloatTensor<Flex>) -> Self {
-        let readable = |t: &FloatTensor<Flex>| {
-            let s = t.layout().strides();
-            s.len() == 4 && s[3] == 1 && s.iter().all(|&x| x >= 0)
-        };
-        let tensor = if readable(&t) { t } else { t.to_contiguous() };
-        let s = tensor.layout().strides();
-        let strides = [s[0] as usize, s[1] as usize, s[2] as usize, 1];
-        let offset = tensor.layout().start_offset();
+    /// Part `part` (0: q, 1: k, 2: v) of a [`readable`] `[b, n, 3, h, d]`
+    /// projection.
+    fn packed(t: &FloatTensor<Flex>, part: usize) -> Self {
+        let s = t.layout().strides();
         Self {
-            tensor,
-            strides,
-            offset,
+            tensor: t.clone(),
+            offset: t.layout().start_offset() + part * s[2] as usize,
+            b_stride: s[0] as usize,
+            h_stride: s[3] as usize,
+            row_stride: s[1] as usize,
+        }
+    }
+
+    /// A [`readable`] `[b, n, h, d]` tensor (the output's gradient).
+    fn merged(t: &FloatTensor<Flex>) -> Self {
+        let s = t.layout().strides();
+        Self {
+            tensor: t.clone(),
+            offset: t.layout().start_offset(),
+            b_stride: s[0] as usize,
+            h_stride: s[2] as usize,
+            row_stride: s[1] as usize,
         }
     }
 
     /// Head `(b, h)` as an `n x d` matrix.
     fn head(&self, b: usize, h: usize) -> Mat {
         let data = self.tensor.storage::<f32>();
-        let start = self.offset + b * self.strides[0] + h * self.strides[1];
+        let start = self.offset + b * self.b_stride + h * self.h_stride;
         Mat {
             // SAFETY: start is the in-bounds offset of the head's first
             // element (the layout's own arithmetic).
             ptr: unsafe { data.as_ptr().add(start) },
-            rs: self.strides[2] as isize,
+            rs: self.row_stride as isize,
             cs: 1,
         }
     }
 }
 
-/// The output buffer of one `[b, h, n, d]` result, filled by one task per
-/// head in `[b, n, h, d]` order so that the model's head merge
-/// (`swap_dims(1, 2)` then `reshape([b, n, h * d])`) needs no copy.
+/// The output buffer of `parts` results over `[b, h, n, d]` heads (the
+/// attention output: 1; the gradients of q, k and v: 3), filled by one
+/// task per head, in `[b, n, parts, h, d]` order: the layout of the model's
+/// merged heads (`[b, n, h * d]`) and of the packed projection.
 struct HeadsOut {
     values: Vec<f32>,
     shape: [usize; 4],
+    parts: usize,
 }
 
 /// A raw pointer that tasks writing disjoint elements may share.
@@ -382,159 +465,134 @@ unsafe impl Send for SharedPtr {}
 unsafe impl Sync for SharedPtr {}
 
 impl HeadsOut {
-    fn new(shape: [usize; 4]) -> Self {
+    fn new(shape: [usize; 4], parts: usize) -> Self {
         Self {
-            values: Vec::with_capacity(shape.iter().product()),
+            values: Vec::with_capacity(shape.iter().product::<usize>() * parts),
             shape,
+            parts,
         }
     }
 
-    /// Where head `(b, h)`'s first row goes (rows [`Self::row_stride`] apart).
-    fn head(&self, base: SharedPtr, b: usize, h: usize) -> *mut f32 {
+    /// Where part `part` of head `(b, h)` starts (rows
+    /// [`Self::row_stride`] apart).
+    fn head(&self, base: SharedPtr, part: usize, b: usize, h: usize) -> *mut f32 {
         let [_, heads, n, d] = self.shape;
-        // SAFETY: within the allocation of b * n * heads * d elements.
-        unsafe { base.0.add(b * n * heads * d + h * d) }
+        // SAFETY: within the allocation of b * n * parts * heads * d elements.
+        unsafe { base.0.add(((b * n * self.parts + part) * heads + h) * d) }
     }
 
     fn row_stride(&self) -> usize {
-        self.shape[1] * self.shape[3]
+        self.parts * self.shape[1] * self.shape[3]
     }
 
-    /// The `[b, h, n, d]` view of the filled buffer.
+    /// The filled buffer: `[b, n, h, d]` for one part, else
+    /// `[b, n, parts, h, d]`.
     ///
     /// # Safety
-    /// Every head must have been written.
+    /// Every part of every head must have been written.
     unsafe fn finish(self) -> FloatTensor<Flex> {
         let [b, h, n, d] = self.shape;
+        let shape = if self.parts == 1 {
+            Shape::new([b, n, h, d])
+        } else {
+            Shape::new([b, n, self.parts, h, d])
+        };
         // SAFETY: the caller's contract.
-        let merged = unsafe { assume_filled(self.values, Shape::new([b, n, h, d])) };
-        merged.transpose(1, 2)
+        unsafe { assume_filled(self.values, shape) }
     }
 }
 
+/// `[b, h, n, d]` of a packed `[b, n, 3, h, d]` shape.
+fn head_shape(qkv: &FloatTensor<Flex>) -> [usize; 4] {
+    let s = qkv.shape();
+    [s[0], s[3], s[1], s[4]]
+}
+
 impl AttentionOps for Flex {
-    fn attention_fused(
-        q: FloatTensor<Flex>,
-        k: FloatTensor<Flex>,
-        v: FloatTensor<Flex>,
-    ) -> FloatTensor<Flex> {
-        if !fits(&[&q, &k, &v]) {
-            return Flex::attention(q, k, v, None, None, AttentionModuleOptions::default());
+    fn attention_packed(qkv: FloatTensor<Flex>) -> FloatTensor<Flex> {
+        if !fits(&qkv, None) {
+            return packed_by_primitives::<Flex>(qkv);
         }
-        let s = q.shape();
-        let shape = [s[0], s[1], s[2], s[3]];
-        let (q, k, v) = (Heads::new(q), Heads::new(k), Heads::new(v));
-        let mut out = HeadsOut::new(shape);
+        let shape = head_shape(&qkv);
+        let qkv = readable(qkv);
+        let [q, k, v] = [0, 1, 2].map(|part| Heads::packed(&qkv, part));
+        let mut out = HeadsOut::new(shape, 1);
         let base = SharedPtr(out.values.as_mut_ptr());
         let out_rs = out.row_stride();
         (0..shape[0] * shape[1]).into_par_iter().for_each(|i| {
             // (the forward has no gradient: q stands in)
             let (b, h, head) = Head::at(i, shape, [&q, &k, &v, &q], out_rs);
             // SAFETY: the heads cover n x d elements at their strides (the
-            // tensors' layouts) and each task writes its own head of `out`.
-            unsafe { forward_task(head, out.head(base, b, h)) }
+            // tensor's layout) and each task writes its own head of `out`.
+            unsafe { forward_task(head, out.head(base, 0, b, h)) }
         });
         // SAFETY: every (b, h) head was written above.
         unsafe { out.finish() }
     }
 
-    fn attention_fused_backward(
-        q: FloatTensor<Flex>,
-        k: FloatTensor<Flex>,
-        v: FloatTensor<Flex>,
+    fn attention_packed_backward(
+        qkv: FloatTensor<Flex>,
         grad: FloatTensor<Flex>,
-    ) -> (FloatTensor<Flex>, FloatTensor<Flex>, FloatTensor<Flex>) {
-        if !fits(&[&q, &k, &v, &grad]) {
-            return decomposed_backward::<Flex>(q, k, v, grad);
+    ) -> FloatTensor<Flex> {
+        if !fits(&qkv, Some(&grad)) {
+            return packed_backward_by_primitives::<Flex>(qkv, grad);
         }
-        let s = q.shape();
-        let shape = [s[0], s[1], s[2], s[3]];
-        let (q, k, v, g) = (
-            Heads::new(q),
-            Heads::new(k),
-            Heads::new(v),
-            Heads::new(grad),
-        );
-        let (mut dq, mut dk, mut dv) = (
-            HeadsOut::new(shape),
-            HeadsOut::new(shape),
-            HeadsOut::new(shape),
-        );
-        let bases = (
-            SharedPtr(dq.values.as_mut_ptr()),
-            SharedPtr(dk.values.as_mut_ptr()),
-            SharedPtr(dv.values.as_mut_ptr()),
-        );
-        let out_rs = dq.row_stride();
+        let shape = head_shape(&qkv);
+        let (qkv, grad) = (readable(qkv), readable(grad));
+        let [q, k, v] = [0, 1, 2].map(|part| Heads::packed(&qkv, part));
+        let g = Heads::merged(&grad);
+        let mut dqkv = HeadsOut::new(shape, 3);
+        let base = SharedPtr(dqkv.values.as_mut_ptr());
+        let out_rs = dqkv.row_stride();
         (0..shape[0] * shape[1]).into_par_iter().for_each(|i| {
             let (b, h, head) = Head::at(i, shape, [&q, &k, &v, &g], out_rs);
-            // SAFETY: as in the forward, for each of the three outputs.
+            // SAFETY: as in the forward, for each of the three parts.
             unsafe {
                 backward_task(
                     head,
-                    dq.head(bases.0, b, h),
-                    dk.head(bases.1, b, h),
-                    dv.head(bases.2, b, h),
+                    dqkv.head(base, 0, b, h),
+                    dqkv.head(base, 1, b, h),
+                    dqkv.head(base, 2, b, h),
                 )
             }
         });
-        // SAFETY: every head of each was written above.
-        unsafe { (dq.finish(), dk.finish(), dv.finish()) }
+        // SAFETY: every part of every head was written above.
+        unsafe { dqkv.finish() }
     }
 }
 
 #[derive(Debug)]
 struct AttentionBackward;
 
-impl<B: Backend + AttentionOps> Backward<B, 3> for AttentionBackward {
-    /// Checkpoints of q, k and v.
-    type State = (NodeId, NodeId, NodeId);
+impl<B: Backend + AttentionOps> Backward<B, 1> for AttentionBackward {
+    /// The checkpoint of `qkv`.
+    type State = NodeId;
 
     fn backward(
         self,
-        ops: Ops<Self::State, 3>,
+        ops: Ops<Self::State, 1>,
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        backward3::<B, _>(ops, grads, |(q_id, k_id, v_id), grad| {
-            let q = checkpointer.retrieve_node_output(q_id);
-            let k = checkpointer.retrieve_node_output(k_id);
-            let v = checkpointer.retrieve_node_output(v_id);
-            let (dq, dk, dv) = B::attention_fused_backward(q, k, v, grad);
-            [dq, dk, dv]
+        let qkv = checkpointer.retrieve_node_output(ops.state);
+        unary::<B, _>(ops.parents, ops.node, grads, |grad| {
+            B::attention_packed_backward(qkv, grad)
         });
     }
 }
 
 impl<B: Backend + AttentionOps, C: CheckpointStrategy> AttentionOps for Autodiff<B, C> {
-    fn attention_fused(
-        q: FloatTensor<Self>,
-        k: FloatTensor<Self>,
-        v: FloatTensor<Self>,
-    ) -> FloatTensor<Self> {
+    fn attention_packed(qkv: FloatTensor<Self>) -> FloatTensor<Self> {
         match AttentionBackward
-            .prepare::<C>([q.node(), k.node(), v.node()])
+            .prepare::<C>([qkv.node()])
             .compute_bound()
             .stateful()
         {
             OpsKind::Tracked(mut prep) => {
-                let state = (
-                    prep.checkpoint(&q),
-                    prep.checkpoint(&k),
-                    prep.checkpoint(&v),
-                );
-                let out = B::attention_fused(
-                    q.primitive().clone(),
-                    k.primitive().clone(),
-                    v.primitive().clone(),
-                );
-                prep.finish(state, out)
+                let state = prep.checkpoint(&qkv);
+                prep.finish(state, B::attention_packed(qkv.primitive().clone()))
             }
-            OpsKind::UnTracked(prep) => prep.finish(B::attention_fused(
-                q.into_primitive(),
-                k.into_primitive(),
-                v.into_primitive(),
-            )),
+            OpsKind::UnTracked(prep) => prep.finish(B::attention_packed(qkv.into_primitive())),
         }
     }
 }
@@ -544,7 +602,7 @@ mod tests {
     use super::*;
     use burn::tensor::Distribution;
 
-    fn max_diff(a: Tensor<4>, b: Tensor<4>) -> f32 {
+    fn max_diff<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
         (a - b).abs().max().into_scalar::<f32>()
     }
 
@@ -552,65 +610,70 @@ mod tests {
     fn fused_attention_matches_burn_forward_and_backward() {
         let device = Device::flex().autodiff();
         // 37 tokens: two whole 16-lane blocks and a tail, as semapp2's 65;
-        // queries from a transposed layout, as the model's head split
-        // produces.
-        let shape = [2, 3, 37, 8];
-        let q = Tensor::<4>::random([2, 37, 3, 8], Distribution::Normal(0.0, 1.5), &device)
-            .require_grad();
-        let k = Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.5), &device).require_grad();
-        let v = Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device).require_grad();
-        let ours = attention(q.clone().swap_dims(1, 2), k.clone(), v.clone());
-        let theirs = burn_attention(
-            q.clone().swap_dims(1, 2),
-            k.clone(),
-            v.clone(),
-            None,
-            None,
-            AttentionModuleOptions::default(),
-        );
-        let diff = max_diff(ours.clone(), theirs.clone());
-        assert!(diff < 1e-5, "forward differs by {diff}");
-        // The loss reads the output through the model's head merge, so the
-        // gradient reaches the kernel as a strided view.
-        let w = Tensor::<3>::random([2, 37, 24], Distribution::Normal(0.0, 1.0), &device);
-        let merge = |t: Tensor<4>| t.swap_dims(1, 2).reshape([2, 37, 24]);
-        let g1 = (merge(ours) * w.clone()).sum().backward();
-        let g2 = (merge(theirs) * w).sum().backward();
-        for (name, x) in [("q", q), ("k", k), ("v", v)] {
-            let diff = max_diff(x.grad(&g1).expect("grad"), x.grad(&g2).expect("grad"));
-            assert!(diff < 1e-4, "{name} gradient differs by {diff}");
+        // 3 heads of 8 channels; the projection contiguous (as the model's
+        // `linear` gives it) and as a permuted view (read through strides).
+        let contiguous =
+            Tensor::<5>::random([2, 37, 3, 3, 8], Distribution::Normal(0.0, 1.5), &device)
+                .require_grad();
+        let permuted =
+            Tensor::<5>::random([3, 2, 3, 37, 8], Distribution::Normal(0.0, 1.5), &device)
+                .require_grad();
+        // Each path builds its own view of the leaf (a node of one graph is
+        // consumed by that graph's backward).
+        let view = |permuted: bool, t: Tensor<5>| {
+            if permuted {
+                t.permute([1, 3, 0, 2, 4])
+            } else {
+                t
+            }
+        };
+        let cases = [
+            ("contiguous", contiguous, false),
+            ("permuted", permuted, true),
+        ];
+        for (name, leaf, permute) in cases {
+            let ours = attention(view(permute, leaf.clone()));
+            let theirs = burn_packed(view(permute, leaf.clone()));
+            let diff = max_diff(ours.clone(), theirs.clone());
+            assert!(diff < 1e-5, "{name}: forward differs by {diff}");
+            // The loss reads the output through the model's head merge.
+            let w = Tensor::<3>::random([2, 37, 24], Distribution::Normal(0.0, 1.0), &device);
+            let merge = |t: Tensor<4>| t.reshape([2, 37, 24]);
+            let g1 = (merge(ours) * w.clone()).sum().backward();
+            let g2 = (merge(theirs) * w).sum().backward();
+            let diff = max_diff(leaf.grad(&g1).expect("grad"), leaf.grad(&g2).expect("grad"));
+            assert!(diff < 1e-4, "{name}: qkv gradient differs by {diff}");
         }
     }
 
     #[test]
     fn fused_backward_matches_the_decomposed_formula() {
         let device = Device::flex();
-        let random = |std: f64| {
-            let t = Tensor::<4>::random([2, 2, 37, 4], Distribution::Normal(0.0, std), &device);
+        let random = |shape: Vec<usize>, std: f64| {
+            let t = Tensor::<5>::random(
+                [1, shape[0], shape[1], shape[2], shape[3]],
+                Distribution::Normal(0.0, std),
+                &device,
+            );
             let values = t.into_data().try_into_vec::<f32>().expect("f32");
-            FloatTensor::<Flex>::from_data(TensorData::new(values, [2, 2, 37, 4]))
+            FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
         };
-        let (q, k, v, g) = (random(2.0), random(2.0), random(1.0), random(1.0));
-        let fused = <Flex as AttentionOps>::attention_fused_backward(
-            q.clone(),
-            k.clone(),
-            v.clone(),
-            g.clone(),
-        );
-        let reference = decomposed_backward::<Flex>(q, k, v, g);
+        // [b, n, 3, h, d] = [2, 37, 3, 2, 4] and its [b, n, h, d] gradient.
+        let qkv = {
+            let t = random(vec![2, 37, 6, 4], 2.0);
+            t.reshape(Shape::new([2, 37, 3, 2, 4]))
+        };
+        let g = random(vec![2, 37, 2, 4], 1.0);
+        let fused = <Flex as AttentionOps>::attention_packed_backward(qkv.clone(), g.clone());
+        let reference = packed_backward_by_primitives::<Flex>(qkv, g);
+        assert_eq!(fused.shape(), reference.shape());
         let to_vec = |t: FloatTensor<Flex>| t.into_data().try_into_vec::<f32>().expect("f32");
-        for (name, a, b) in [
-            ("dq", fused.0, reference.0),
-            ("dk", fused.1, reference.1),
-            ("dv", fused.2, reference.2),
-        ] {
-            let (a, b) = (to_vec(a), to_vec(b));
-            let diff = a
-                .iter()
-                .zip(&b)
-                .map(|(p, q)| (p - q).abs())
-                .fold(0.0, f32::max);
-            assert!(diff < 1e-4, "{name} differs by {diff}");
-        }
+        let (a, b) = (to_vec(fused), to_vec(reference));
+        let diff = a
+            .iter()
+            .zip(&b)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f32::max);
+        assert!(diff < 1e-4, "d qkv differs by {diff}");
     }
 }

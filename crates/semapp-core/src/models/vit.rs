@@ -252,25 +252,14 @@ impl SelfAttention {
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, n, d] = x.dims();
-        let hd = d / self.heads;
-        // q, k and v each from their third of the fused qkv weight (the
-        // same products as one [d, 3d] projection split afterwards): slicing
-        // the small weight instead of the [B, N, 3d] activation keeps the
-        // backward pass from materialising three zero-padded copies of it.
-        let w = self.qkv.weight.val();
-        let bias = self.qkv.bias.as_ref().map(|p| p.val());
-        let project = |i: usize| {
-            linear(
-                x.clone(),
-                w.clone().narrow(1, i * d, d),
-                bias.clone().map(|t| t.narrow(0, i * d, d)),
-            )
-            .reshape([b, n, self.heads, hd])
-            .swap_dims(1, 2)
-        };
-        let (q, k, v) = (project(0), project(1), project(2));
-        let out = attention(q, k, v);
-        self.proj.forward(out.swap_dims(1, 2).reshape([b, n, d]))
+        // The fused projection, `[B, N, 3D]`, viewed as q, k and v of each
+        // head (MAE's `reshape(B, N, 3, heads, D / heads)`): the attention
+        // op reads the heads in place and returns them merged.
+        let qkv = self
+            .qkv
+            .forward(x)
+            .reshape([b, n, 3, self.heads, d / self.heads]);
+        self.proj.forward(attention(qkv).reshape([b, n, d]))
     }
 }
 
