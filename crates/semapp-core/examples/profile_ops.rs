@@ -139,7 +139,7 @@ fn main() {
         gelu(x[0].clone())
     });
     bench("gelu, semapp's flex kernel", 6, runs, &[[B, N, 768]], |x| {
-        semapp_core::models::gelu::gelu(x[0].clone())
+        semapp_core::models::gelu::gelu(x[0].clone(), None)
     });
     bench(
         "add [32,65,192]",

@@ -7,41 +7,73 @@
 //! evaluates `0.5 x (1 + erf(x / sqrt 2))` with the Abramowitz-Stegun 7.1.26
 //! rational approximation of erf (absolute error below 1.5e-7, the same
 //! formula as PyTorch's vectorised CPU kernel) in loops the compiler
-//! vectorises, split over the rayon pool, forward and backward. Every other
-//! backend keeps its own `gelu`.
+//! vectorises, split over the rayon pool, forward and backward. The op adds
+//! a bias row first (`gelu(x W + b)` of the MLP's first layer, whose
+//! product then runs without its bias): one pass over the activation
+//! instead of a bias pass and a GELU pass. Every other backend keeps its
+//! own add and `gelu`.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{unary, Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::NodeId;
 use burn::backend::ops::ActivationOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, TensorMetadata};
 use burn::prelude::*;
-use burn::tensor::DType;
+use burn::tensor::{DType, Shape};
 use multiversion::multiversion;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use super::extension::{contiguous, filled_by};
 
-/// GELU as a backend operation with its own backward.
+/// `gelu(x + bias)`, the bias (`[d]`) broadcast over the rows of `x`
+/// (`[..., d]`), as a backend operation with its own backward.
 #[backend_extension(Flex, Autodiff)]
 pub trait GeluOps: Backend {
-    fn gelu_erf(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::gelu(x)
+    fn gelu_erf(x: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self> {
+        Self::gelu(add_row::<Self>(x, bias))
     }
 
-    fn gelu_erf_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::gelu_backward(x, grad)
+    /// The gradient with respect to `x` (and, summed over rows, to `bias`).
+    fn gelu_erf_backward(
+        x: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        Self::gelu_backward(add_row::<Self>(x, bias), grad)
     }
 }
 
-/// Exact GELU of a tensor on any device (fast path on flex).
-pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+/// `x + bias` with `bias` `[d]` broadcast over `x`'s rows.
+fn add_row<B: Backend>(x: FloatTensor<B>, bias: FloatTensor<B>) -> FloatTensor<B> {
+    let rank = x.shape().num_dims();
+    let mut dims = vec![1; rank];
+    dims[rank - 1] = bias.shape()[0];
+    B::float_add(x, B::float_reshape(bias, Shape::from(dims)))
+}
+
+/// Exact GELU of `x + bias` on any device (fast path on flex), `bias` of
+/// `x`'s last dim broadcast over its rows (none: 0).
+pub fn gelu<const D: usize>(x: Tensor<D>, bias: Option<Tensor<1>>) -> Tensor<D> {
+    let d = x.dims()[D - 1];
     if x.dtype() == DType::F32 && x.device() == Device::flex() {
-        Tensor::from_dispatch(<Dispatch as GeluOps>::gelu_erf(x.into_dispatch()))
+        let bias = bias.unwrap_or_else(|| Tensor::zeros([d], &x.device()));
+        Tensor::from_dispatch(<Dispatch as GeluOps>::gelu_erf(
+            x.into_dispatch(),
+            bias.into_dispatch(),
+        ))
     } else {
+        let x = match bias {
+            Some(b) => {
+                let mut dims = [1; D];
+                dims[D - 1] = d;
+                x + b.reshape(dims)
+            }
+            None => x,
+        };
         burn::tensor::activation::gelu(x)
     }
 }
@@ -83,68 +115,111 @@ fn erf_and_gauss(x: f32) -> (f32, f32) {
     ((1.0 - poly * g).copysign(z), g)
 }
 
+/// `out = gelu(x + bias)` for rows of `bias.len()` values.
 #[inline(always)]
-fn gelu_rows(x: &[f32], out: &mut [MaybeUninit<f32>]) {
-    for (o, &v) in out.iter_mut().zip(x) {
-        let (erf, _) = erf_and_gauss(v);
-        o.write(0.5 * v * (1.0 + erf));
+fn gelu_rows(x: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
+    for (o, x) in out
+        .chunks_exact_mut(bias.len())
+        .zip(x.chunks_exact(bias.len()))
+    {
+        for ((o, &v), &b) in o.iter_mut().zip(x).zip(bias) {
+            let v = v + b;
+            let (erf, _) = erf_and_gauss(v);
+            o.write(0.5 * v * (1.0 + erf));
+        }
     }
 }
 
+/// `out = grad * gelu'(x + bias)` for rows of `bias.len()` values.
 #[inline(always)]
-fn gelu_backward_rows(x: &[f32], grad: &[f32], out: &mut [MaybeUninit<f32>]) {
-    for ((o, &v), &g) in out.iter_mut().zip(x).zip(grad) {
-        let (erf, gauss) = erf_and_gauss(v);
-        o.write(g * (0.5 * (1.0 + erf) + v * INV_SQRT_2PI * gauss));
+fn gelu_backward_rows(x: &[f32], bias: &[f32], grad: &[f32], out: &mut [MaybeUninit<f32>]) {
+    let d = bias.len();
+    for ((o, x), g) in out
+        .chunks_exact_mut(d)
+        .zip(x.chunks_exact(d))
+        .zip(grad.chunks_exact(d))
+    {
+        for (((o, &v), &g), &b) in o.iter_mut().zip(x).zip(g).zip(bias) {
+            let v = v + b;
+            let (erf, gauss) = erf_and_gauss(v);
+            o.write(g * (0.5 * (1.0 + erf) + v * INV_SQRT_2PI * gauss));
+        }
     }
 }
 
-/// GELU of a chunk, compiled for AVX-512 and AVX2 + FMA besides the
+/// GELU of whole rows, compiled for AVX-512 and AVX2 + FMA besides the
 /// baseline and picked at run time.
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
-fn gelu_chunk(x: &[f32], out: &mut [MaybeUninit<f32>]) {
-    gelu_rows(x, out)
+fn gelu_chunk(x: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
+    gelu_rows(x, bias, out)
 }
 
-/// GELU's backward of a chunk (same targets).
+/// GELU's backward of whole rows (same targets).
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
-fn backward_chunk(x: &[f32], g: &[f32], out: &mut [MaybeUninit<f32>]) {
-    gelu_backward_rows(x, g, out)
+fn backward_chunk(x: &[f32], bias: &[f32], g: &[f32], out: &mut [MaybeUninit<f32>]) {
+    gelu_backward_rows(x, bias, g, out)
+}
+
+/// Whether the kernels apply: f32 `x` with rows of `bias`'s length and an
+/// f32 `[d]` bias (and a gradient of `x`'s shape).
+fn fits(x: &FloatTensor<Flex>, bias: &FloatTensor<Flex>, grad: Option<&FloatTensor<Flex>>) -> bool {
+    let (s, b) = (x.shape(), bias.shape());
+    x.dtype() == DType::F32
+        && bias.dtype() == DType::F32
+        && b.num_dims() == 1
+        && s.num_dims() >= 1
+        && b[0] == s[s.num_dims() - 1]
+        && b[0] > 0
+        && grad.is_none_or(|g| g.dtype() == DType::F32 && g.shape() == s)
+}
+
+/// Elements per task: whole rows, about [`CHUNK`] values.
+fn rows_chunk(d: usize) -> usize {
+    CHUNK.div_ceil(d).max(1) * d
 }
 
 const CHUNK: usize = 1 << 14;
 
 impl GeluOps for Flex {
-    fn gelu_erf(x: FloatTensor<Flex>) -> FloatTensor<Flex> {
-        if x.dtype() != DType::F32 {
-            return Flex::gelu(x);
+    fn gelu_erf(x: FloatTensor<Flex>, bias: FloatTensor<Flex>) -> FloatTensor<Flex> {
+        if !fits(&x, &bias, None) {
+            return Flex::gelu(add_row::<Flex>(x, bias));
         }
-        let x = contiguous(x);
+        let (x, bias) = (contiguous(x), contiguous(bias));
         let src = x.as_slice::<f32>().expect("contiguous f32");
+        let b = bias.as_slice::<f32>().expect("contiguous f32");
+        let chunk = rows_chunk(b.len());
         // SAFETY: the chunks of the output and of the input correspond one
-        // to one and `gelu_chunk` writes every element of its output chunk.
+        // to one, hold whole rows, and `gelu_chunk` writes every element of
+        // its output chunk.
         unsafe {
             filled_by(x.shape(), |out| {
-                out.par_chunks_mut(CHUNK)
-                    .zip(src.par_chunks(CHUNK))
-                    .for_each(|(o, s)| gelu_chunk(s, o))
+                out.par_chunks_mut(chunk)
+                    .zip(src.par_chunks(chunk))
+                    .for_each(|(o, s)| gelu_chunk(s, b, o))
             })
         }
     }
 
-    fn gelu_erf_backward(x: FloatTensor<Flex>, grad: FloatTensor<Flex>) -> FloatTensor<Flex> {
-        if x.dtype() != DType::F32 || grad.dtype() != DType::F32 || x.shape() != grad.shape() {
-            return Flex::gelu_backward(x, grad);
+    fn gelu_erf_backward(
+        x: FloatTensor<Flex>,
+        bias: FloatTensor<Flex>,
+        grad: FloatTensor<Flex>,
+    ) -> FloatTensor<Flex> {
+        if !fits(&x, &bias, Some(&grad)) {
+            return Flex::gelu_backward(add_row::<Flex>(x, bias), grad);
         }
-        let (x, grad) = (contiguous(x), contiguous(grad));
+        let (x, bias, grad) = (contiguous(x), contiguous(bias), contiguous(grad));
         let xs = x.as_slice::<f32>().expect("contiguous f32");
+        let b = bias.as_slice::<f32>().expect("contiguous f32");
         let gs = grad.as_slice::<f32>().expect("contiguous f32");
+        let chunk = rows_chunk(b.len());
         // SAFETY: as in `gelu_erf`.
         unsafe {
             filled_by(x.shape(), |out| {
-                out.par_chunks_mut(CHUNK)
-                    .zip(xs.par_chunks(CHUNK).zip(gs.par_chunks(CHUNK)))
-                    .for_each(|(o, (s, g))| backward_chunk(s, g, o))
+                out.par_chunks_mut(chunk)
+                    .zip(xs.par_chunks(chunk).zip(gs.par_chunks(chunk)))
+                    .for_each(|(o, (s, g))| backward_chunk(s, b, g, o))
             })
         }
     }
@@ -153,34 +228,52 @@ impl GeluOps for Flex {
 #[derive(Debug)]
 struct GeluBackward;
 
-impl<B: Backend + GeluOps> Backward<B, 1> for GeluBackward {
-    type State = burn::backend::autodiff::NodeId;
+impl<B: Backend + GeluOps> Backward<B, 2> for GeluBackward {
+    /// Checkpoints of `x` and `bias`.
+    type State = (NodeId, NodeId);
 
     fn backward(
         self,
-        ops: Ops<Self::State, 1>,
+        ops: Ops<Self::State, 2>,
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let input = checkpointer.retrieve_node_output(ops.state);
-        unary::<B, _>(ops.parents, ops.node, grads, |grad| {
-            B::gelu_erf_backward(input, grad)
-        });
+        let grad = grads.consume::<B>(&ops.node);
+        let x = checkpointer.retrieve_node_output(ops.state.0);
+        let bias = checkpointer.retrieve_node_output(ops.state.1);
+        let dx = B::gelu_erf_backward(x, bias, grad);
+        let [node_x, node_bias] = ops.parents;
+        if let Some(node) = node_bias {
+            // The bias's gradient: dx summed over every row.
+            let s = dx.shape();
+            let d = s[s.num_dims() - 1];
+            let rows = B::float_reshape(dx.clone(), Shape::new([s.num_elements() / d, d]));
+            let db = B::float_reshape(B::float_sum_dim(rows, 0), Shape::new([d]));
+            grads.register::<B>(node.id, db);
+        }
+        if let Some(node) = node_x {
+            grads.register::<B>(node.id, dx);
+        }
     }
 }
 
 impl<B: Backend + GeluOps, C: CheckpointStrategy> GeluOps for Autodiff<B, C> {
-    fn gelu_erf(x: FloatTensor<Self>) -> FloatTensor<Self> {
+    fn gelu_erf(x: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self> {
         match GeluBackward
-            .prepare::<C>([x.node()])
+            .prepare::<C>([x.node(), bias.node()])
             .compute_bound()
             .stateful()
         {
             OpsKind::Tracked(mut prep) => {
-                let state = prep.checkpoint(&x);
-                prep.finish(state, B::gelu_erf(x.primitive().clone()))
+                let state = (prep.checkpoint(&x), prep.checkpoint(&bias));
+                prep.finish(
+                    state,
+                    B::gelu_erf(x.primitive().clone(), bias.primitive().clone()),
+                )
             }
-            OpsKind::UnTracked(prep) => prep.finish(B::gelu_erf(x.into_primitive())),
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::gelu_erf(x.into_primitive(), bias.into_primitive()))
+            }
         }
     }
 }
@@ -220,12 +313,15 @@ mod tests {
 
     #[test]
     fn fast_gelu_and_its_derivative_match_the_exact_formula() {
+        // One row of 4001 values and a bias row that shifts them by up to
+        // +-0.3 (the kernels see x + bias).
+        let bias: Vec<f32> = (0..4001).map(|j| (j % 7) as f32 * 0.1 - 0.3).collect();
         let xs: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.006).collect();
         let mut y = vec![MaybeUninit::new(0f32); xs.len()];
         let g = vec![1f32; xs.len()];
         let mut dy = vec![MaybeUninit::new(0f32); xs.len()];
-        gelu_chunk(&xs, &mut y);
-        backward_chunk(&xs, &g, &mut dy);
+        gelu_chunk(&xs, &bias, &mut y);
+        backward_chunk(&xs, &bias, &g, &mut dy);
         // SAFETY: initialised above (and overwritten by the kernels).
         let (y, dy) = unsafe {
             (
@@ -233,7 +329,8 @@ mod tests {
                 dy.iter().map(|v| v.assume_init()).collect::<Vec<f32>>(),
             )
         };
-        for ((&x, &v), &d) in xs.iter().zip(&y).zip(&dy) {
+        for (((&x, &b), &v), &d) in xs.iter().zip(&bias).zip(&y).zip(&dy) {
+            let x = x + b;
             let (want, dwant) = reference(x as f64);
             assert!(
                 (v as f64 - want).abs() < 5e-6,
@@ -251,8 +348,10 @@ mod tests {
         let device = Device::flex().autodiff();
         let x = Tensor::<3>::random([3, 70, 130], Distribution::Normal(0.0, 2.0), &device)
             .require_grad();
-        let ours = gelu(x.clone());
-        let theirs = burn::tensor::activation::gelu(x.clone());
+        let bias =
+            Tensor::<1>::random([130], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let ours = gelu(x.clone(), Some(bias.clone()));
+        let theirs = burn::tensor::activation::gelu(x.clone() + bias.clone().reshape([1, 1, 130]));
         let diff: f32 = (ours.clone() - theirs.clone())
             .abs()
             .max()
@@ -261,9 +360,20 @@ mod tests {
         let w = Tensor::<3>::random([3, 70, 130], Distribution::Normal(0.0, 1.0), &device);
         let g1 = (ours * w.clone()).sum().backward();
         let g2 = (theirs * w).sum().backward();
-        let d1 = x.grad(&g1).expect("grad");
-        let d2 = x.grad(&g2).expect("grad");
-        let diff: f32 = (d1 - d2).abs().max().into_scalar::<f32>();
-        assert!(diff < 1e-5, "gradient differs by {diff}");
+        let diff: f32 = (x.grad(&g1).expect("grad") - x.grad(&g2).expect("grad"))
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(diff < 1e-5, "x gradient differs by {diff}");
+        let diff: f32 = (bias.grad(&g1).expect("grad") - bias.grad(&g2).expect("grad"))
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(diff < 1e-3, "bias gradient differs by {diff}");
+        // Without a bias: plain GELU.
+        let plain = gelu(x.clone().detach(), None);
+        let want = burn::tensor::activation::gelu(x.detach());
+        let diff: f32 = (plain - want).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "unbiased forward differs by {diff}");
     }
 }

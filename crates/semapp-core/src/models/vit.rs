@@ -287,11 +287,15 @@ impl Block {
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let x = x.clone() + self.attn.forward(layer_norm(&self.norm1, x, LN_EPS));
-        let h = self.fc2.forward(gelu(self.fc1.forward(layer_norm(
-            &self.norm2,
-            x.clone(),
-            LN_EPS,
-        ))));
+        // fc1's bias goes into the GELU pass instead of a pass of its own.
+        let hidden = linear(
+            layer_norm(&self.norm2, x.clone(), LN_EPS),
+            self.fc1.weight.val(),
+            None,
+        );
+        let h = self
+            .fc2
+            .forward(gelu(hidden, self.fc1.bias.as_ref().map(|b| b.val())));
         x + h
     }
 }
