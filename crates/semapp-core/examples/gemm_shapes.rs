@@ -203,4 +203,29 @@ fn main() {
             s.name
         );
     }
+    // One attention head's products (65 tokens, head width 64 or 32), one
+    // thread each as the fused attention kernel runs them.
+    for (name, m, n, k) in [
+        ("scores q k^T, d 64", 65, 65, 64),
+        ("p v, d 64", 65, 64, 65),
+        ("scores q k^T, d 32", 65, 65, 32),
+        ("scores, 64 tokens", 64, 64, 64),
+    ] {
+        let s = Shape {
+            name,
+            m,
+            n,
+            k,
+            lhs_t: false,
+        };
+        let a = vec![0.5f32; m * k];
+        let b = vec![0.25f32; k * n];
+        let mut c = vec![0.0f32; m * n];
+        let one = best_gflops(2 * m * n * k, || {
+            for _ in 0..100 {
+                unsafe { product(&s, c.as_mut_ptr(), &a, &b, 0, k, Parallelism::None) }
+            }
+        }) * 100.0;
+        println!("{name:20} {m:5} {n:4} {k:5}  {:>9} {one:9.1}", "");
+    }
 }
