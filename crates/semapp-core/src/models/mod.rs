@@ -8,6 +8,7 @@ pub mod densenet;
 mod extension;
 pub mod gelu;
 pub mod layer_norm;
+pub mod residual;
 pub mod vit;
 
 use std::path::Path;

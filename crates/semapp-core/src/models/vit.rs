@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 use super::attention::attention;
 use super::gelu::gelu;
 use super::layer_norm::layer_norm;
+use super::residual::residual_add;
 use super::ModelsError;
 
 /// LayerNorm epsilon of every norm (MAE's `partial(nn.LayerNorm, eps=1e-6)`).
@@ -250,16 +251,28 @@ impl SelfAttention {
         }
     }
 
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, n, d] = x.dims();
-        // The fused projection, `[B, N, 3D]`, viewed as q, k and v of each
-        // head (MAE's `reshape(B, N, 3, heads, D / heads)`): the attention
-        // op reads the heads in place and returns them merged.
+    /// `x + attention(x_norm)`: the fused projection, `[B, N, 3D]`, viewed
+    /// as q, k and v of each head (MAE's `reshape(B, N, 3, heads, D /
+    /// heads)`; the attention op reads the heads in place and returns them
+    /// merged), then `proj` with its bias added in the residual pass.
+    fn forward_residual(&self, x: Tensor<3>, x_norm: Tensor<3>) -> Tensor<3> {
+        let [b, n, d] = x_norm.dims();
         let qkv = self
             .qkv
-            .forward(x)
+            .forward(x_norm)
             .reshape([b, n, 3, self.heads, d / self.heads]);
-        self.proj.forward(attention(qkv).reshape([b, n, d]))
+        let heads = attention(qkv).reshape([b, n, d]);
+        with_bias_in_residual(&self.proj, x, heads)
+    }
+}
+
+/// `x + linear(h)`, the layer's bias added in the residual pass instead of
+/// a pass of its own.
+fn with_bias_in_residual(layer: &Linear, x: Tensor<3>, h: Tensor<3>) -> Tensor<3> {
+    let y = linear(h, layer.weight.val(), None);
+    match &layer.bias {
+        Some(bias) => residual_add(x, y, bias.val()),
+        None => x + y,
     }
 }
 
@@ -286,17 +299,16 @@ impl Block {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let x = x.clone() + self.attn.forward(layer_norm(&self.norm1, x, LN_EPS));
-        // fc1's bias goes into the GELU pass instead of a pass of its own.
+        let x_norm = layer_norm(&self.norm1, x.clone(), LN_EPS);
+        let x = self.attn.forward_residual(x, x_norm);
+        // fc1's bias goes into the GELU pass, fc2's into the residual pass.
         let hidden = linear(
             layer_norm(&self.norm2, x.clone(), LN_EPS),
             self.fc1.weight.val(),
             None,
         );
-        let h = self
-            .fc2
-            .forward(gelu(hidden, self.fc1.bias.as_ref().map(|b| b.val())));
-        x + h
+        let h = gelu(hidden, self.fc1.bias.as_ref().map(|b| b.val()));
+        with_bias_in_residual(&self.fc2, x, h)
     }
 }
 

@@ -1,0 +1,205 @@
+//! The residual connection with the sublayer's output bias, `x + y + bias`,
+//! as one pass, through burn's backend extension.
+//!
+//! A Transformer block ends each sublayer (attention's `proj`, the MLP's
+//! `fc2`) with a `linear` whose bias add is a pass of its own over the
+//! activation, followed by the residual add, another pass. On flex this op
+//! takes the product without its bias and does both in one pass over rows
+//! split across the rayon pool; the backward is burn's (the output's
+//! gradient for `x` and `y`, its row sum for the bias). Every other backend
+//! keeps the two adds.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, TensorMetadata};
+use burn::prelude::*;
+use burn::tensor::{DType, Shape};
+use multiversion::multiversion;
+use rayon::prelude::*;
+use std::mem::MaybeUninit;
+
+use super::extension::{backward3, contiguous, filled_by};
+
+/// `x + y + bias`, `x` and `y` of one shape `[..., d]`, `bias` `[d]`
+/// broadcast over the rows, as a backend operation with its own backward.
+#[backend_extension(Flex, Autodiff)]
+pub trait ResidualOps: Backend {
+    fn residual_add(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        by_primitives::<Self>(x, y, bias)
+    }
+}
+
+/// [`ResidualOps::residual_add`] from burn's primitive ops.
+fn by_primitives<B: Backend>(
+    x: FloatTensor<B>,
+    y: FloatTensor<B>,
+    bias: FloatTensor<B>,
+) -> FloatTensor<B> {
+    let rank = y.shape().num_dims();
+    let mut dims = vec![1; rank];
+    dims[rank - 1] = bias.shape()[0];
+    let y = B::float_add(y, B::float_reshape(bias, Shape::from(dims)));
+    B::float_add(x, y)
+}
+
+/// `x + y + bias` on any device (one pass on flex), `bias` of the last dim
+/// broadcast over the rows.
+pub fn residual_add<const D: usize>(x: Tensor<D>, y: Tensor<D>, bias: Tensor<1>) -> Tensor<D> {
+    if y.dtype() == DType::F32 && y.device() == Device::flex() {
+        Tensor::from_dispatch(<Dispatch as ResidualOps>::residual_add(
+            x.into_dispatch(),
+            y.into_dispatch(),
+            bias.into_dispatch(),
+        ))
+    } else {
+        let mut dims = [1; D];
+        dims[D - 1] = bias.dims()[0];
+        x + (y + bias.reshape(dims))
+    }
+}
+
+/// `out = x + y + bias` for rows of `bias.len()` values, compiled for
+/// AVX-512 and AVX2 + FMA besides the baseline and picked at run time.
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn add_rows(x: &[f32], y: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
+    let d = bias.len();
+    for ((o, x), y) in out
+        .chunks_exact_mut(d)
+        .zip(x.chunks_exact(d))
+        .zip(y.chunks_exact(d))
+    {
+        for (((o, &a), &b), &c) in o.iter_mut().zip(x).zip(y).zip(bias) {
+            o.write(a + (b + c));
+        }
+    }
+}
+
+/// Elements per task: whole rows, about 16 Ki values.
+fn rows_chunk(d: usize) -> usize {
+    (1usize << 14).div_ceil(d).max(1) * d
+}
+
+impl ResidualOps for Flex {
+    fn residual_add(
+        x: FloatTensor<Flex>,
+        y: FloatTensor<Flex>,
+        bias: FloatTensor<Flex>,
+    ) -> FloatTensor<Flex> {
+        let (s, b) = (y.shape(), bias.shape());
+        let fits = [&x, &y, &bias].iter().all(|t| t.dtype() == DType::F32)
+            && x.shape() == s
+            && b.num_dims() == 1
+            && s.num_dims() >= 1
+            && b[0] == s[s.num_dims() - 1]
+            && b[0] > 0;
+        if !fits {
+            return by_primitives::<Flex>(x, y, bias);
+        }
+        let (x, y, bias) = (contiguous(x), contiguous(y), contiguous(bias));
+        let xs = x.as_slice::<f32>().expect("contiguous f32");
+        let ys = y.as_slice::<f32>().expect("contiguous f32");
+        let bs = bias.as_slice::<f32>().expect("contiguous f32");
+        let chunk = rows_chunk(bs.len());
+        // SAFETY: the output's chunks and the inputs' correspond one to one,
+        // hold whole rows, and `add_rows` writes every element of its chunk.
+        unsafe {
+            filled_by(s, |out| {
+                out.par_chunks_mut(chunk)
+                    .zip(xs.par_chunks(chunk).zip(ys.par_chunks(chunk)))
+                    .for_each(|(o, (a, b))| add_rows(a, b, bs, o))
+            })
+        }
+    }
+}
+
+#[derive(Debug)]
+struct ResidualBackward;
+
+impl<B: Backend + ResidualOps> Backward<B, 3> for ResidualBackward {
+    type State = ();
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 3>,
+        grads: &mut Gradients,
+        _checkpointer: &mut Checkpointer,
+    ) {
+        backward3::<B, _>(ops, grads, |(), grad| {
+            // The bias's gradient: the output's gradient summed over rows.
+            let s = grad.shape();
+            let d = s[s.num_dims() - 1];
+            let rows = B::float_reshape(grad.clone(), Shape::new([s.num_elements() / d, d]));
+            let db = B::float_reshape(B::float_sum_dim(rows, 0), Shape::new([d]));
+            [grad.clone(), grad, db]
+        });
+    }
+}
+
+impl<B: Backend + ResidualOps, C: CheckpointStrategy> ResidualOps for Autodiff<B, C> {
+    fn residual_add(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let nodes = [x.node(), y.node(), bias.node()];
+        ResidualBackward
+            .prepare::<C>(nodes)
+            .compute_bound()
+            .stateless(B::residual_add(
+                x.into_primitive(),
+                y.into_primitive(),
+                bias.into_primitive(),
+            ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn fused_residual_matches_the_two_adds_forward_and_backward() {
+        let device = Device::flex().autodiff();
+        // 70 rows of 130: chunks of whole rows, a row length that is not a
+        // multiple of the SIMD width.
+        let random = |shape: [usize; 3]| {
+            Tensor::<3>::random(shape, Distribution::Normal(0.0, 1.0), &device).require_grad()
+        };
+        let (x, y) = (random([2, 35, 130]), random([2, 35, 130]));
+        let bias =
+            Tensor::<1>::random([130], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let ours = residual_add(x.clone(), y.clone(), bias.clone());
+        let theirs = x.clone() + (y.clone() + bias.clone().reshape([1, 1, 130]));
+        let diff: f32 = (ours.clone() - theirs.clone())
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(diff < 1e-6, "forward differs by {diff}");
+        let w = Tensor::<3>::random([2, 35, 130], Distribution::Normal(0.0, 1.0), &device);
+        let g1 = (ours * w.clone()).sum().backward();
+        let g2 = (theirs * w).sum().backward();
+        for (name, a, b) in [
+            ("x", x.grad(&g1), x.grad(&g2)),
+            ("y", y.grad(&g1), y.grad(&g2)),
+        ] {
+            let diff: f32 = (a.expect("grad") - b.expect("grad"))
+                .abs()
+                .max()
+                .into_scalar::<f32>();
+            assert!(diff < 1e-6, "{name} gradient differs by {diff}");
+        }
+        let diff: f32 = (bias.grad(&g1).expect("grad") - bias.grad(&g2).expect("grad"))
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(diff < 1e-4, "bias gradient differs by {diff}");
+    }
+}
