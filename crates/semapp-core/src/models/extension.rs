@@ -7,8 +7,8 @@ use std::mem::MaybeUninit;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::Ops;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Backend, Flex};
-use burn::tensor::{Shape, TensorData};
+use burn::backend::{Backend, Flex, TensorMetadata};
+use burn::tensor::{DType, Shape, TensorData};
 
 /// The body of a three-input op's backward step: takes the output's
 /// gradient, lets `input_grads` turn it (with the step's state) into the
@@ -26,6 +26,41 @@ pub(crate) fn backward3<B: Backend, S>(
             grads.register::<B>(node.id, g);
         }
     }
+}
+
+/// `x + bias`, `bias` (`[d]`) broadcast over the rows of `x` (`[..., d]`).
+pub(crate) fn add_bias_row<B: Backend>(x: FloatTensor<B>, bias: FloatTensor<B>) -> FloatTensor<B> {
+    let rank = x.shape().num_dims();
+    let mut dims = vec![1; rank];
+    dims[rank - 1] = bias.shape()[0];
+    B::float_add(x, B::float_reshape(bias, Shape::from(dims)))
+}
+
+/// The gradient of a bias row broadcast over `grad`'s rows: `grad`
+/// (`[..., d]`) summed over every row, `[d]`.
+pub(crate) fn bias_row_grad<B: Backend>(grad: FloatTensor<B>) -> FloatTensor<B> {
+    let s = grad.shape();
+    let d = s[s.num_dims() - 1];
+    let rows = B::float_reshape(grad, Shape::new([s.num_elements() / d, d]));
+    B::float_reshape(B::float_sum_dim(rows, 0), Shape::new([d]))
+}
+
+/// Whether an f32 kernel over rows applies: f32 `x` whose rows have the
+/// length of the f32 `[d]` `bias`, d > 0.
+pub(crate) fn fits_bias_rows(x: &FloatTensor<Flex>, bias: &FloatTensor<Flex>) -> bool {
+    let (s, b) = (x.shape(), bias.shape());
+    x.dtype() == DType::F32
+        && bias.dtype() == DType::F32
+        && b.num_dims() == 1
+        && s.num_dims() >= 1
+        && b[0] == s[s.num_dims() - 1]
+        && b[0] > 0
+}
+
+/// Elements per task of a kernel over rows of `d` values: whole rows,
+/// about 16 Ki values.
+pub(crate) fn rows_chunk(d: usize) -> usize {
+    (1usize << 14).div_ceil(d).max(1) * d
 }
 
 /// `t` itself if its f32 values are one contiguous run from offset 0, else

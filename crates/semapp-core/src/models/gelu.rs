@@ -22,19 +22,21 @@ use burn::backend::ops::ActivationOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, TensorMetadata};
 use burn::prelude::*;
-use burn::tensor::{DType, Shape};
+use burn::tensor::DType;
 use multiversion::multiversion;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-use super::extension::{contiguous, filled_by};
+use super::extension::{
+    add_bias_row, bias_row_grad, contiguous, filled_by, fits_bias_rows, rows_chunk,
+};
 
 /// `gelu(x + bias)`, the bias (`[d]`) broadcast over the rows of `x`
 /// (`[..., d]`), as a backend operation with its own backward.
 #[backend_extension(Flex, Autodiff)]
 pub trait GeluOps: Backend {
     fn gelu_erf(x: FloatTensor<Self>, bias: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::gelu(add_row::<Self>(x, bias))
+        Self::gelu(add_bias_row::<Self>(x, bias))
     }
 
     /// The gradient with respect to `x` (and, summed over rows, to `bias`).
@@ -43,16 +45,8 @@ pub trait GeluOps: Backend {
         bias: FloatTensor<Self>,
         grad: FloatTensor<Self>,
     ) -> FloatTensor<Self> {
-        Self::gelu_backward(add_row::<Self>(x, bias), grad)
+        Self::gelu_backward(add_bias_row::<Self>(x, bias), grad)
     }
-}
-
-/// `x + bias` with `bias` `[d]` broadcast over `x`'s rows.
-fn add_row<B: Backend>(x: FloatTensor<B>, bias: FloatTensor<B>) -> FloatTensor<B> {
-    let rank = x.shape().num_dims();
-    let mut dims = vec![1; rank];
-    dims[rank - 1] = bias.shape()[0];
-    B::float_add(x, B::float_reshape(bias, Shape::from(dims)))
 }
 
 /// Exact GELU of `x + bias` on any device (fast path on flex), `bias` of
@@ -160,30 +154,10 @@ fn backward_chunk(x: &[f32], bias: &[f32], g: &[f32], out: &mut [MaybeUninit<f32
     gelu_backward_rows(x, bias, g, out)
 }
 
-/// Whether the kernels apply: f32 `x` with rows of `bias`'s length and an
-/// f32 `[d]` bias (and a gradient of `x`'s shape).
-fn fits(x: &FloatTensor<Flex>, bias: &FloatTensor<Flex>, grad: Option<&FloatTensor<Flex>>) -> bool {
-    let (s, b) = (x.shape(), bias.shape());
-    x.dtype() == DType::F32
-        && bias.dtype() == DType::F32
-        && b.num_dims() == 1
-        && s.num_dims() >= 1
-        && b[0] == s[s.num_dims() - 1]
-        && b[0] > 0
-        && grad.is_none_or(|g| g.dtype() == DType::F32 && g.shape() == s)
-}
-
-/// Elements per task: whole rows, about [`CHUNK`] values.
-fn rows_chunk(d: usize) -> usize {
-    CHUNK.div_ceil(d).max(1) * d
-}
-
-const CHUNK: usize = 1 << 14;
-
 impl GeluOps for Flex {
     fn gelu_erf(x: FloatTensor<Flex>, bias: FloatTensor<Flex>) -> FloatTensor<Flex> {
-        if !fits(&x, &bias, None) {
-            return Flex::gelu(add_row::<Flex>(x, bias));
+        if !fits_bias_rows(&x, &bias) {
+            return Flex::gelu(add_bias_row::<Flex>(x, bias));
         }
         let (x, bias) = (contiguous(x), contiguous(bias));
         let src = x.as_slice::<f32>().expect("contiguous f32");
@@ -206,8 +180,8 @@ impl GeluOps for Flex {
         bias: FloatTensor<Flex>,
         grad: FloatTensor<Flex>,
     ) -> FloatTensor<Flex> {
-        if !fits(&x, &bias, Some(&grad)) {
-            return Flex::gelu_backward(add_row::<Flex>(x, bias), grad);
+        if !fits_bias_rows(&x, &bias) || grad.dtype() != DType::F32 || grad.shape() != x.shape() {
+            return Flex::gelu_backward(add_bias_row::<Flex>(x, bias), grad);
         }
         let (x, bias, grad) = (contiguous(x), contiguous(bias), contiguous(grad));
         let xs = x.as_slice::<f32>().expect("contiguous f32");
@@ -244,12 +218,7 @@ impl<B: Backend + GeluOps> Backward<B, 2> for GeluBackward {
         let dx = B::gelu_erf_backward(x, bias, grad);
         let [node_x, node_bias] = ops.parents;
         if let Some(node) = node_bias {
-            // The bias's gradient: dx summed over every row.
-            let s = dx.shape();
-            let d = s[s.num_dims() - 1];
-            let rows = B::float_reshape(dx.clone(), Shape::new([s.num_elements() / d, d]));
-            let db = B::float_reshape(B::float_sum_dim(rows, 0), Shape::new([d]));
-            grads.register::<B>(node.id, db);
+            grads.register::<B>(node.id, bias_row_grad::<B>(dx.clone()));
         }
         if let Some(node) = node_x {
             grads.register::<B>(node.id, dx);

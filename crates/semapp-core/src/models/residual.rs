@@ -16,12 +16,14 @@ use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, TensorMetadata};
 use burn::prelude::*;
-use burn::tensor::{DType, Shape};
+use burn::tensor::DType;
 use multiversion::multiversion;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-use super::extension::{backward3, contiguous, filled_by};
+use super::extension::{
+    add_bias_row, backward3, bias_row_grad, contiguous, filled_by, fits_bias_rows, rows_chunk,
+};
 
 /// `x + y + bias`, `x` and `y` of one shape `[..., d]`, `bias` `[d]`
 /// broadcast over the rows, as a backend operation with its own backward.
@@ -42,11 +44,7 @@ fn by_primitives<B: Backend>(
     y: FloatTensor<B>,
     bias: FloatTensor<B>,
 ) -> FloatTensor<B> {
-    let rank = y.shape().num_dims();
-    let mut dims = vec![1; rank];
-    dims[rank - 1] = bias.shape()[0];
-    let y = B::float_add(y, B::float_reshape(bias, Shape::from(dims)));
-    B::float_add(x, y)
+    B::float_add(x, add_bias_row::<B>(y, bias))
 }
 
 /// `x + y + bias` on any device (one pass on flex), `bias` of the last dim
@@ -81,25 +79,14 @@ fn add_rows(x: &[f32], y: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
     }
 }
 
-/// Elements per task: whole rows, about 16 Ki values.
-fn rows_chunk(d: usize) -> usize {
-    (1usize << 14).div_ceil(d).max(1) * d
-}
-
 impl ResidualOps for Flex {
     fn residual_add(
         x: FloatTensor<Flex>,
         y: FloatTensor<Flex>,
         bias: FloatTensor<Flex>,
     ) -> FloatTensor<Flex> {
-        let (s, b) = (y.shape(), bias.shape());
-        let fits = [&x, &y, &bias].iter().all(|t| t.dtype() == DType::F32)
-            && x.shape() == s
-            && b.num_dims() == 1
-            && s.num_dims() >= 1
-            && b[0] == s[s.num_dims() - 1]
-            && b[0] > 0;
-        if !fits {
+        let s = y.shape();
+        if !fits_bias_rows(&y, &bias) || x.dtype() != DType::F32 || x.shape() != s {
             return by_primitives::<Flex>(x, y, bias);
         }
         let (x, y, bias) = (contiguous(x), contiguous(y), contiguous(bias));
@@ -132,11 +119,7 @@ impl<B: Backend + ResidualOps> Backward<B, 3> for ResidualBackward {
         _checkpointer: &mut Checkpointer,
     ) {
         backward3::<B, _>(ops, grads, |(), grad| {
-            // The bias's gradient: the output's gradient summed over rows.
-            let s = grad.shape();
-            let d = s[s.num_dims() - 1];
-            let rows = B::float_reshape(grad.clone(), Shape::new([s.num_elements() / d, d]));
-            let db = B::float_reshape(B::float_sum_dim(rows, 0), Shape::new([d]));
+            let db = bias_row_grad::<B>(grad.clone());
             [grad.clone(), grad, db]
         });
     }
