@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use burn::module::{ModuleVisitor, Param, ParamGroup, ParamId};
 use burn::optim::decay::WeightDecayConfig;
-use burn::optim::{AdamConfig, AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -42,6 +42,9 @@ pub enum TrainError {
     #[error("invalid training setup: {0}")]
     Setup(String),
 }
+
+mod adamw;
+pub use adamw::FusedAdamW;
 
 type Result<T> = std::result::Result<T, TrainError>;
 
@@ -324,7 +327,8 @@ impl ModuleVisitor for NoDecay {
 }
 
 /// The optimiser of a run: Adam with L2 for the CNN, AdamW with MAE's
-/// no-decay group for the ViTs (public for benchmarks).
+/// no-decay group for the ViTs (burn's formula, one pass per tensor on
+/// flex: [`FusedAdamW`]; public for benchmarks).
 pub fn optimizer(net: &Network, spec: &ModelSpec, recipe: &Recipe) -> ModuleOptimizer {
     match spec.kind {
         ModelKind::Semapp => AdamConfig::new()
@@ -337,13 +341,12 @@ pub fn optimizer(net: &Network, spec: &ModelSpec, recipe: &Recipe) -> ModuleOpti
         _ => {
             let mut nd = NoDecay(Vec::new());
             net.visit(&mut nd);
-            let base = AdamWConfig::new()
-                .with_beta_1(recipe.beta1 as f32)
-                .with_beta_2(recipe.beta2 as f32)
-                .with_weight_decay(recipe.weight_decay as f32);
-            let no_decay = base.clone().with_weight_decay(0.0).build();
-            base.init()
-                .with_group(ParamGroup::from_ids(nd.0), no_decay, None)
+            let adamw = |decay| FusedAdamW::new(recipe.beta1 as f32, recipe.beta2 as f32, decay);
+            ModuleOptimizer::from(adamw(recipe.weight_decay as f32)).with_group(
+                ParamGroup::from_ids(nd.0),
+                adamw(0.0),
+                None,
+            )
         }
     }
 }

@@ -5,7 +5,7 @@
 
 pub mod attention;
 pub mod densenet;
-mod extension;
+pub(crate) mod extension;
 pub mod gelu;
 pub mod layer_norm;
 pub mod residual;
