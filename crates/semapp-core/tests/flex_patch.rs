@@ -193,10 +193,12 @@ fn deep_products_split_over_the_inner_dimension_match_the_formula() {
 }
 
 #[test]
-fn large_first_dim_sums_split_by_columns_match_row_order_sums() {
-    // `[rows, d]` summed over rows (a bias gradient) with d not a multiple
-    // of the 16-column split, contiguous and as a column slice of a wider
-    // tensor: every column is summed in row order, so the sums are exact.
+fn large_first_dim_sums_add_row_blocks_in_order_on_any_thread_count() {
+    // `[rows, d]` summed over rows (a bias gradient), rows not a multiple
+    // of the 64-row blocks, contiguous and as a column slice of a wider
+    // tensor: each block of 64 rows is summed in row order, then the
+    // blocks' sums in block order, so the sums are exact, and the same on
+    // one thread as on several.
     let (rows, width, d) = (2080, 300, 200);
     let x = values(rows * width, 14);
     let sliced = tensor(x.clone(), [rows, width]).narrow(1, 10, d);
@@ -204,15 +206,109 @@ fn large_first_dim_sums_split_by_columns_match_row_order_sums() {
         .flat_map(|r| x[r * width + 10..r * width + 10 + d].to_vec())
         .collect();
     let mut want = vec![0.0f32; d];
-    for r in 0..rows {
+    let mut row_order = vec![0.0f32; d];
+    for block in contiguous.chunks(64 * d) {
+        let mut partial = vec![0.0f32; d];
+        for row in block.chunks(d) {
+            for c in 0..d {
+                partial[c] += row[c];
+                row_order[c] += row[c];
+            }
+        }
         for c in 0..d {
-            want[c] += contiguous[r * d + c];
+            want[c] += partial[c];
         }
     }
-    assert_eq!(read(sliced.sum_dim(0)), want, "column slice");
-    assert_eq!(
-        read(tensor(contiguous, [rows, d]).sum_dim(0)),
-        want,
-        "contiguous"
-    );
+    // The data tells the two orders apart, so the test checks the order.
+    assert_ne!(want, row_order);
+    let single = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool");
+    for threads in ["default", "one"] {
+        let sum = |t: Tensor<2>| {
+            if threads == "one" {
+                single.install(|| read(t.sum_dim(0)))
+            } else {
+                read(t.sum_dim(0))
+            }
+        };
+        assert_eq!(sum(sliced.clone()), want, "column slice, {threads} pool");
+        assert_eq!(
+            sum(tensor(contiguous.clone(), [rows, d])),
+            want,
+            "contiguous, {threads} pool"
+        );
+    }
+}
+
+#[test]
+fn conv2d_input_gradients_match_the_formula() {
+    // d/dx sum(conv2d(x, w) * g) = sum over co, kh, kw of g[b, co, oh, ow]
+    // w[co, ci, kh, kw] at oh = ih + p - kh, ow = iw + p - kw: through the
+    // flipped-kernel convolution (32 input channels and more, stride 1) and
+    // through the transposed convolution (fewer channels, stride 2).
+    use burn::tensor::module::conv2d;
+    use burn::tensor::ops::ConvOptions;
+    let device = Device::flex().autodiff();
+    for (cin, k, p, stride) in [
+        (33, 3, 1, 1),
+        (40, 3, 0, 1),
+        (36, 1, 0, 1),
+        (8, 3, 1, 1),
+        (33, 3, 1, 2),
+    ] {
+        let (b, co, h, w) = (2, 5, 7, 6);
+        let oh = (h + 2 * p - k) / stride + 1;
+        let ow = (w + 2 * p - k) / stride + 1;
+        let xv = values(b * cin * h * w, 21);
+        let wv = values(co * cin * k * k, 22);
+        let gv = values(b * co * oh * ow, 23);
+        let x = Tensor::<4>::from_data(TensorData::new(xv, [b, cin, h, w]), &device).require_grad();
+        let wt = Tensor::<4>::from_data(TensorData::new(wv.clone(), [co, cin, k, k]), &device);
+        let g = Tensor::<4>::from_data(TensorData::new(gv.clone(), [b, co, oh, ow]), &device);
+        let y = conv2d(
+            x.clone(),
+            wt,
+            None,
+            ConvOptions::new([stride; 2], [p; 2], [1, 1], 1),
+        );
+        let grads = (y * g).sum().backward();
+        let got = read(x.grad(&grads).expect("x grad"));
+        for bi in 0..b {
+            for ci in 0..cin {
+                for ih in 0..h {
+                    for iw in 0..w {
+                        let mut want = 0.0f32;
+                        for c in 0..co {
+                            for kh in 0..k {
+                                for kw in 0..k {
+                                    let (sh, sw) = (ih + p, iw + p);
+                                    if sh < kh
+                                        || sw < kw
+                                        || (sh - kh) % stride != 0
+                                        || (sw - kw) % stride != 0
+                                    {
+                                        continue;
+                                    }
+                                    let (y0, x0) = ((sh - kh) / stride, (sw - kw) / stride);
+                                    if y0 >= oh || x0 >= ow {
+                                        continue;
+                                    }
+                                    want += gv[((bi * co + c) * oh + y0) * ow + x0]
+                                        * wv[((c * cin + ci) * k + kh) * k + kw];
+                                }
+                            }
+                        }
+                        let at = ((bi * cin + ci) * h + ih) * w + iw;
+                        assert!(
+                            (got[at] - want).abs() < 1e-4,
+                            "cin {cin} k {k} p {p} stride {stride} at ({bi}, {ci}, {ih}, {iw}): {} vs {want}",
+                            got[at]
+                        );
+                    }
+                }
+            }
+        }
+    }
 }
