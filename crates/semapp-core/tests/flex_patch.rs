@@ -246,7 +246,7 @@ fn large_first_dim_sums_add_row_blocks_in_order_on_any_thread_count() {
 fn conv2d_input_gradients_match_the_formula() {
     // d/dx sum(conv2d(x, w) * g) = sum over co, kh, kw of g[b, co, oh, ow]
     // w[co, ci, kh, kw] at oh = ih + p - kh, ow = iw + p - kw: through the
-    // flipped-kernel convolution (32 input channels and more, stride 1) and
+    // flipped-kernel convolution (8 input channels and more, stride 1) and
     // through the transposed convolution (fewer channels, stride 2).
     use burn::tensor::module::conv2d;
     use burn::tensor::ops::ConvOptions;
@@ -255,7 +255,7 @@ fn conv2d_input_gradients_match_the_formula() {
         (33, 3, 1, 1),
         (40, 3, 0, 1),
         (36, 1, 0, 1),
-        (8, 3, 1, 1),
+        (4, 3, 1, 1),
         (33, 3, 1, 2),
     ] {
         let (b, co, h, w) = (2, 5, 7, 6);
@@ -309,6 +309,100 @@ fn conv2d_input_gradients_match_the_formula() {
                     }
                 }
             }
+        }
+    }
+}
+
+#[test]
+fn conv2d_outputs_and_weight_gradients_match_the_formula() {
+    // y[b, o, yy, xx] = bias[o] + sum over c, i, j of w[o, c, i, j]
+    // x[b, c, yy * s + i - p_top, xx * s + j - p_left] (0 outside), and
+    // d/dw sum(y * g) = sum over b, yy, xx of g[b, o, yy, xx] times the same
+    // input value: the column products (stride 1, one group: 3x3 with and
+    // without padding, 1x1, a 2x3 kernel, 17 samples, more than the 8
+    // partial sums) and flex's general paths (stride 2, two groups,
+    // asymmetric padding).
+    use burn::tensor::module::conv2d;
+    use burn::tensor::ops::ConvOptions;
+    let device = Device::flex().autodiff();
+    // (batch, c_in, c_out, kernel, padding (top, bottom, left, right), stride, groups)
+    let cases = [
+        (2, 5, 4, [3, 3], [1, 1, 1, 1], 1, 1),
+        // 40 x 9 column rows of 45 x 70 positions: two tiles of output rows.
+        (2, 40, 2, [3, 3], [1, 1, 1, 1], 1, 1),
+        (17, 3, 2, [3, 3], [0, 0, 0, 0], 1, 1),
+        (2, 6, 3, [1, 1], [0, 0, 0, 0], 1, 1),
+        (2, 4, 3, [2, 3], [1, 1, 1, 1], 1, 1),
+        (2, 4, 3, [3, 3], [1, 1, 1, 1], 2, 1),
+        (2, 4, 6, [3, 3], [1, 1, 1, 1], 1, 2),
+        (2, 4, 3, [3, 3], [1, 0, 2, 1], 1, 1),
+    ];
+    for (b, cin, co, [kh, kw], [pt, pb, pl, pr], s, groups) in cases {
+        let (h, w) = (45, 70);
+        let oh = (h + pt + pb - kh) / s + 1;
+        let ow = (w + pl + pr - kw) / s + 1;
+        let cg = cin / groups;
+        let xv = values(b * cin * h * w, 31);
+        let wv = values(co * cg * kh * kw, 32);
+        let bv = values(co, 33);
+        let gv = values(b * co * oh * ow, 34);
+        let x = Tensor::<4>::from_data(TensorData::new(xv.clone(), [b, cin, h, w]), &device);
+        let wt = Tensor::<4>::from_data(TensorData::new(wv.clone(), [co, cg, kh, kw]), &device)
+            .require_grad();
+        let bias = Tensor::<1>::from_data(TensorData::new(bv.clone(), [co]), &device);
+        let g = Tensor::<4>::from_data(TensorData::new(gv.clone(), [b, co, oh, ow]), &device);
+        let mut options = ConvOptions::new([s, s], [0, 0], [1, 1], groups);
+        options.padding = [(pt, pb), (pl, pr)];
+        let y = conv2d(x, wt.clone(), Some(bias), options);
+        let got_y = read(y.clone());
+        let grads = (y * g).sum().backward();
+        let got_w = read(wt.grad(&grads).expect("w grad"));
+        let input = |bi: usize, c: usize, yy: usize, xx: usize, i: usize, j: usize| {
+            let (iy, ix) = (yy * s + i, xx * s + j);
+            if iy < pt || ix < pl || iy - pt >= h || ix - pl >= w {
+                0.0
+            } else {
+                xv[((bi * cin + c) * h + iy - pt) * w + ix - pl]
+            }
+        };
+        let what = format!("batch {b} c_in {cin} kernel {kh}x{kw} padding {pt},{pb},{pl},{pr} stride {s} groups {groups}");
+        // The weight gradient sums up to 17 x 45 x 70 terms: f64 here, and a
+        // tolerance relative to the sum of their magnitudes.
+        let mut want_w = vec![0.0f64; co * cg * kh * kw];
+        let mut size_w = vec![0.0f64; co * cg * kh * kw];
+        for bi in 0..b {
+            for o in 0..co {
+                for yy in 0..oh {
+                    for xx in 0..ow {
+                        let mut want = bv[o];
+                        let gval = gv[((bi * co + o) * oh + yy) * ow + xx];
+                        for c in 0..cg {
+                            let ci = o / (co / groups) * cg + c;
+                            for i in 0..kh {
+                                for j in 0..kw {
+                                    let v = input(bi, ci, yy, xx, i, j);
+                                    let wi = ((o * cg + c) * kh + i) * kw + j;
+                                    want += wv[wi] * v;
+                                    want_w[wi] += f64::from(gval * v);
+                                    size_w[wi] += f64::from((gval * v).abs());
+                                }
+                            }
+                        }
+                        let got = got_y[((bi * co + o) * oh + yy) * ow + xx];
+                        assert!(
+                            (got - want).abs() < 1e-4,
+                            "{what}, y ({bi}, {o}, {yy}, {xx}): {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+        for (i, &got) in got_w.iter().enumerate() {
+            let (want, size) = (want_w[i], size_w[i]);
+            assert!(
+                (f64::from(got) - want).abs() <= 1e-5 * size + 1e-5,
+                "{what}, dw[{i}]: {got} vs {want}"
+            );
         }
     }
 }
