@@ -5,7 +5,7 @@
 
 pub mod attention;
 pub mod densenet;
-pub(crate) mod extension;
+mod extension;
 pub mod gelu;
 pub mod layer_norm;
 pub mod residual;
