@@ -9,6 +9,7 @@ use burn::backend::autodiff::ops::Ops;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Backend, Flex, TensorMetadata};
 use burn::tensor::{DType, Shape, TensorData};
+use rayon::prelude::*;
 
 /// The body of a three-input op's backward step: takes the output's
 /// gradient, lets `input_grads` turn it (with the step's state) into the
@@ -88,6 +89,30 @@ pub(crate) unsafe fn filled_by(
     fill(&mut values.spare_capacity_mut()[..n]);
     // SAFETY: `fill` initialised the first n elements (the caller's contract).
     unsafe { assume_filled(values, shape) }
+}
+
+/// A new f32 tensor of `shape` written chunk by chunk on the rayon pool:
+/// `kernel(inputs, out)` gets each `chunk`-element run of the output (the
+/// last one shorter) with the same runs of every input, which must hold at
+/// least as many values as the output.
+///
+/// # Safety
+/// `kernel` must initialise every element of the output run it is given.
+pub(crate) unsafe fn filled_by_chunks<const N: usize>(
+    shape: Shape,
+    chunk: usize,
+    inputs: [&[f32]; N],
+    kernel: impl Fn([&[f32]; N], &mut [MaybeUninit<f32>]) + Sync,
+) -> FloatTensor<Flex> {
+    // SAFETY: every run of the output goes to `kernel`, which initialises
+    // it (the caller's contract).
+    unsafe {
+        filled_by(shape, |out| {
+            out.par_chunks_mut(chunk)
+                .enumerate()
+                .for_each(|(i, o)| kernel(inputs.map(|s| &s[i * chunk..i * chunk + o.len()]), o))
+        })
+    }
 }
 
 /// `values` as a tensor of `shape`, after a kernel wrote its first

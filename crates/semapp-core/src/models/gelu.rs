@@ -24,11 +24,10 @@ use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, Tensor
 use burn::prelude::*;
 use burn::tensor::DType;
 use multiversion::multiversion;
-use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use super::extension::{
-    add_bias_row, bias_row_grad, contiguous, filled_by, fits_bias_rows, rows_chunk,
+    add_bias_row, bias_row_grad, contiguous, filled_by_chunks, fits_bias_rows, rows_chunk,
 };
 
 /// `gelu(x + bias)`, the bias (`[d]`) broadcast over the rows of `x`
@@ -162,15 +161,11 @@ impl GeluOps for Flex {
         let (x, bias) = (contiguous(x), contiguous(bias));
         let src = x.as_slice::<f32>().expect("contiguous f32");
         let b = bias.as_slice::<f32>().expect("contiguous f32");
-        let chunk = rows_chunk(b.len());
-        // SAFETY: the chunks of the output and of the input correspond one
-        // to one, hold whole rows, and `gelu_chunk` writes every element of
-        // its output chunk.
+        // SAFETY: the runs hold whole rows, and `gelu_chunk` writes every
+        // element of its output run.
         unsafe {
-            filled_by(x.shape(), |out| {
-                out.par_chunks_mut(chunk)
-                    .zip(src.par_chunks(chunk))
-                    .for_each(|(o, s)| gelu_chunk(s, b, o))
+            filled_by_chunks(x.shape(), rows_chunk(b.len()), [src], |[s], o| {
+                gelu_chunk(s, b, o)
             })
         }
     }
@@ -187,13 +182,10 @@ impl GeluOps for Flex {
         let xs = x.as_slice::<f32>().expect("contiguous f32");
         let b = bias.as_slice::<f32>().expect("contiguous f32");
         let gs = grad.as_slice::<f32>().expect("contiguous f32");
-        let chunk = rows_chunk(b.len());
         // SAFETY: as in `gelu_erf`.
         unsafe {
-            filled_by(x.shape(), |out| {
-                out.par_chunks_mut(chunk)
-                    .zip(xs.par_chunks(chunk).zip(gs.par_chunks(chunk)))
-                    .for_each(|(o, (s, g))| backward_chunk(s, b, g, o))
+            filled_by_chunks(x.shape(), rows_chunk(b.len()), [xs, gs], |[s, g], o| {
+                backward_chunk(s, b, g, o)
             })
         }
     }

@@ -26,7 +26,7 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-use super::extension::{backward3, contiguous, filled_by, lane_sum2, lane_sum3};
+use super::extension::{backward3, contiguous, filled_by, filled_by_chunks, lane_sum2, lane_sum3};
 
 /// LayerNorm over the last dimension as a backend operation with its own
 /// backward.
@@ -224,15 +224,12 @@ impl LayerNormOps for Flex {
         let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
         let g = gamma.as_slice::<f32>().expect("contiguous f32");
         let b = beta.as_slice::<f32>().expect("contiguous f32");
-        let chunk = ROWS_PER_TASK * g.len();
         let src = x.as_slice::<f32>().expect("contiguous f32");
-        // SAFETY: output and input chunks correspond one to one (whole rows)
-        // and `forward_chunk` writes every element of its output chunk.
+        // SAFETY: the runs hold whole rows, and `forward_chunk` writes every
+        // element of its output run.
         unsafe {
-            filled_by(x.shape(), |out| {
-                out.par_chunks_mut(chunk)
-                    .zip(src.par_chunks(chunk))
-                    .for_each(|(o, s)| forward_chunk(s, g, b, epsilon as f32, o))
+            filled_by_chunks(x.shape(), ROWS_PER_TASK * g.len(), [src], |[s], o| {
+                forward_chunk(s, g, b, epsilon as f32, o)
             })
         }
     }

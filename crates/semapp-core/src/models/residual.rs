@@ -18,11 +18,11 @@ use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, Tensor
 use burn::prelude::*;
 use burn::tensor::DType;
 use multiversion::multiversion;
-use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use super::extension::{
-    add_bias_row, backward3, bias_row_grad, contiguous, filled_by, fits_bias_rows, rows_chunk,
+    add_bias_row, backward3, bias_row_grad, contiguous, filled_by_chunks, fits_bias_rows,
+    rows_chunk,
 };
 
 /// `x + y + bias`, `x` and `y` of one shape `[..., d]`, `bias` `[d]`
@@ -93,14 +93,11 @@ impl ResidualOps for Flex {
         let xs = x.as_slice::<f32>().expect("contiguous f32");
         let ys = y.as_slice::<f32>().expect("contiguous f32");
         let bs = bias.as_slice::<f32>().expect("contiguous f32");
-        let chunk = rows_chunk(bs.len());
-        // SAFETY: the output's chunks and the inputs' correspond one to one,
-        // hold whole rows, and `add_rows` writes every element of its chunk.
+        // SAFETY: the runs hold whole rows, and `add_rows` writes every
+        // element of its run.
         unsafe {
-            filled_by(s, |out| {
-                out.par_chunks_mut(chunk)
-                    .zip(xs.par_chunks(chunk).zip(ys.par_chunks(chunk)))
-                    .for_each(|(o, (a, b))| add_rows(a, b, bs, o))
+            filled_by_chunks(s, rows_chunk(bs.len()), [xs, ys], |[a, b], o| {
+                add_rows(a, b, bs, o)
             })
         }
     }
