@@ -210,6 +210,9 @@ fn main() {
         ("p v, d 64", 65, 64, 65),
         ("scores q k^T, d 32", 65, 65, 32),
         ("scores, 64 tokens", 64, 64, 64),
+        // What the attention kernel hands gemm once the class token's
+        // column is apart (models/attention.rs `product`).
+        ("scores, 64 columns", 65, 64, 64),
     ] {
         let s = Shape {
             name,

@@ -4,11 +4,13 @@
 //! forward + backward (autodiff device). `bench/pytorch/profile_ops.py`
 //! times the same ops in PyTorch.
 //!
-//! `cargo run --release -p semapp-core --example profile_ops -- [--threads 2] [--runs 15]`
+//! `cargo run --release -p semapp-core --example profile_ops -- [--threads 2] [--runs 15] [--only TEXT]`
+//! (`--only`: the ops whose name contains TEXT)
 //!
 //! Prints JSON lines `{op, count, fwd_ms, fwd_bwd_ms}`: `count` is how often
 //! the op runs in one forward, the times are per call (median).
 
+use std::sync::OnceLock;
 use std::time::Instant;
 
 use burn::prelude::*;
@@ -20,6 +22,9 @@ use serde_json::json;
 
 const B: usize = 32;
 const N: usize = 65;
+
+/// `--only`: time just the ops whose name contains this.
+static ONLY: OnceLock<String> = OnceLock::new();
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -53,6 +58,9 @@ fn bench<const D: usize, const E: usize>(
     inputs: &[[usize; D]],
     op: impl Fn(&[Tensor<D>]) -> Tensor<E>,
 ) {
+    if ONLY.get().is_some_and(|only| !name.contains(only.as_str())) {
+        return;
+    }
     let plain = Device::flex();
     let ad = Device::flex().autodiff();
     let xs: Vec<Tensor<D>> = inputs.iter().map(|&s| rand(s, &plain)).collect();
@@ -84,6 +92,9 @@ fn main() {
         match a.as_str() {
             "--threads" => threads = it.next().and_then(|s| s.parse().ok()).expect("N"),
             "--runs" => runs = it.next().and_then(|s| s.parse().ok()).expect("N"),
+            "--only" => {
+                let _ = ONLY.set(it.next().expect("--only TEXT"));
+            }
             other => panic!("unknown argument {other}"),
         }
     }
@@ -126,6 +137,20 @@ fn main() {
                 None,
                 AttentionModuleOptions::default(),
             )
+        });
+    }
+    // semapp's fused kernel reads q, k and v from the packed projection.
+    for &(name, count, h, hd) in &[
+        ("attention 3 heads x 64, semapp's flex kernel", 6, 3, 64),
+        (
+            "attention 4 heads x 32 (dec), semapp's flex kernel",
+            2,
+            4,
+            32,
+        ),
+    ] {
+        bench(name, count, runs, &[[B, N, 3, h, hd]], |x| {
+            semapp_core::models::attention::attention(x[0].clone())
         });
     }
     let g = rand([192], &dev).into_data();

@@ -193,14 +193,38 @@ impl Mat {
 #[inline(always)]
 unsafe fn product(
     m: usize,
-    n: usize,
+    mut n: usize,
     k: usize,
-    dst: *mut f32,
+    mut dst: *mut f32,
     dst_rs: usize,
     lhs: Mat,
-    rhs: Mat,
+    mut rhs: Mat,
     beta: f32,
 ) {
+    // gemm tiles dst's columns 64 at a time, so 65 of them (the 64 patches
+    // and the class token of a score matrix) cost a second, mostly empty
+    // tile pass: a 65 x 65 x 64 product runs at 84-93 GFLOP/s on one
+    // thread, its 65 x 64 x 64 part at 158 (examples/gemm_shapes.rs). The
+    // first column then goes as m dot products, the other 64 through gemm.
+    if n % 64 == 1 && n > 1 && lhs.cs == 1 && rhs.rs == 1 {
+        for i in 0..m {
+            // SAFETY: row i of lhs and column 0 of rhs are k contiguous
+            // elements within their operands (the caller's contract).
+            let dot = unsafe {
+                let a = std::slice::from_raw_parts(lhs.ptr.offset(i as isize * lhs.rs), k);
+                let b = std::slice::from_raw_parts(rhs.ptr, k);
+                lane_sum2(a, b, |x, y| x * y)
+            };
+            // SAFETY: dst row i has n writable elements.
+            unsafe { *dst.add(i * dst_rs) = beta * dot };
+        }
+        // SAFETY: column 1 of dst and of rhs lie within them (n > 1).
+        unsafe {
+            dst = dst.add(1);
+            rhs.ptr = rhs.ptr.offset(rhs.cs);
+        }
+        n -= 1;
+    }
     // SAFETY: the caller's contract; gemm does not read dst (read_dst false).
     unsafe {
         gemm::gemm(
@@ -608,15 +632,22 @@ mod tests {
 
     #[test]
     fn fused_attention_matches_burn_forward_and_backward() {
+        // 37 tokens: two whole 16-lane blocks and a tail; 65 as semapp2's
+        // (the score products' first column computed apart from gemm's).
+        for n in [37, 65] {
+            matches_burn_with_tokens(n);
+        }
+    }
+
+    fn matches_burn_with_tokens(n: usize) {
         let device = Device::flex().autodiff();
-        // 37 tokens: two whole 16-lane blocks and a tail, as semapp2's 65;
         // 3 heads of 8 channels; the projection contiguous (as the model's
         // `linear` gives it) and as a permuted view (read through strides).
         let contiguous =
-            Tensor::<5>::random([2, 37, 3, 3, 8], Distribution::Normal(0.0, 1.5), &device)
+            Tensor::<5>::random([2, n, 3, 3, 8], Distribution::Normal(0.0, 1.5), &device)
                 .require_grad();
         let permuted =
-            Tensor::<5>::random([3, 2, 3, 37, 8], Distribution::Normal(0.0, 1.5), &device)
+            Tensor::<5>::random([3, 2, 3, n, 8], Distribution::Normal(0.0, 1.5), &device)
                 .require_grad();
         // Each path builds its own view of the leaf (a node of one graph is
         // consumed by that graph's backward).
@@ -635,14 +666,17 @@ mod tests {
             let ours = attention(view(permute, leaf.clone()));
             let theirs = burn_packed(view(permute, leaf.clone()));
             let diff = max_diff(ours.clone(), theirs.clone());
-            assert!(diff < 1e-5, "{name}: forward differs by {diff}");
+            assert!(diff < 1e-5, "{name}, {n} tokens: forward differs by {diff}");
             // The loss reads the output through the model's head merge.
-            let w = Tensor::<3>::random([2, 37, 24], Distribution::Normal(0.0, 1.0), &device);
-            let merge = |t: Tensor<4>| t.reshape([2, 37, 24]);
+            let w = Tensor::<3>::random([2, n, 24], Distribution::Normal(0.0, 1.0), &device);
+            let merge = |t: Tensor<4>| t.reshape([2, n, 24]);
             let g1 = (merge(ours) * w.clone()).sum().backward();
             let g2 = (merge(theirs) * w).sum().backward();
             let diff = max_diff(leaf.grad(&g1).expect("grad"), leaf.grad(&g2).expect("grad"));
-            assert!(diff < 1e-4, "{name}: qkv gradient differs by {diff}");
+            assert!(
+                diff < 1e-4,
+                "{name}, {n} tokens: qkv gradient differs by {diff}"
+            );
         }
     }
 
