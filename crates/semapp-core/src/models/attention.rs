@@ -31,6 +31,7 @@ use burn::tensor::module::attention as burn_attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{DType, Shape, Slice};
 use multiversion::multiversion;
+use multiversion::target::selected_target;
 use rayon::prelude::*;
 
 use super::extension::{assume_filled, lane_sum2, LANES};
@@ -273,7 +274,14 @@ fn row_max(row: &[f32]) -> f32 {
 /// # Safety
 /// `q` and `k` must cover n x d elements at their strides.
 #[inline(always)]
-unsafe fn probabilities(q: Mat, k: Mat, n: usize, d: usize, scale: f32, p: &mut [f32]) {
+unsafe fn probabilities<const FMA: bool>(
+    q: Mat,
+    k: Mat,
+    n: usize,
+    d: usize,
+    scale: f32,
+    p: &mut [f32],
+) {
     debug_assert_eq!(p.len(), n * n);
     // SAFETY: the caller's contract; p holds n x n.
     unsafe { product(n, n, d, p.as_mut_ptr(), n, q, k.t(), scale) };
@@ -283,13 +291,13 @@ unsafe fn probabilities(q: Mat, k: Mat, n: usize, d: usize, scale: f32, p: &mut 
         let mut chunks = row.chunks_exact_mut(LANES);
         for c in &mut chunks {
             for (s, x) in acc.iter_mut().zip(c.iter_mut()) {
-                *x = exp_nonpos(*x - max);
+                *x = exp_nonpos::<FMA>(*x - max);
                 *s += *x;
             }
         }
         let mut sum = 0.0;
         for x in chunks.into_remainder() {
-            *x = exp_nonpos(*x - max);
+            *x = exp_nonpos::<FMA>(*x - max);
             sum += *x;
         }
         let inv = 1.0 / (sum + acc.iter().sum::<f32>());
@@ -339,7 +347,7 @@ impl Head {
 /// The operands must cover n x d elements at their strides, `out` n rows of
 /// d elements at row stride `out_rs` that no other task writes.
 #[inline(always)]
-unsafe fn forward_head(h: Head, out: *mut f32) {
+unsafe fn forward_head<const FMA: bool>(h: Head, out: *mut f32) {
     let (n, d) = (h.n, h.d);
     let mut p = vec![0.0f32; n * n];
     let p_mat = Mat {
@@ -349,7 +357,7 @@ unsafe fn forward_head(h: Head, out: *mut f32) {
     };
     // SAFETY: the caller's contract; p is n x n.
     unsafe {
-        probabilities(h.q, h.k, n, d, 1.0 / (d as f32).sqrt(), &mut p);
+        probabilities::<FMA>(h.q, h.k, n, d, 1.0 / (d as f32).sqrt(), &mut p);
         product(n, d, n, out, h.out_rs, p_mat, h.v, 1.0);
     }
 }
@@ -357,7 +365,7 @@ unsafe fn forward_head(h: Head, out: *mut f32) {
 /// # Safety
 /// As [`forward_head`], for each of `dq`, `dk` and `dv`.
 #[inline(always)]
-unsafe fn backward_head(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
+unsafe fn backward_head<const FMA: bool>(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
     let (n, d) = (h.n, h.d);
     let scale = 1.0 / (d as f32).sqrt();
     let mut p = vec![0.0f32; n * n];
@@ -370,7 +378,7 @@ unsafe fn backward_head(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
     // SAFETY (all products): the caller's contract for the head operands
     // and outputs; p and ds are n x n, row-major.
     unsafe {
-        probabilities(h.q, h.k, n, d, scale, &mut p);
+        probabilities::<FMA>(h.q, h.k, n, d, scale, &mut p);
         // dV = P^T dO
         product(n, d, n, dv, h.out_rs, square(&p).t(), h.grad, 1.0);
         // dP = dO V^T
@@ -397,7 +405,14 @@ unsafe fn backward_head(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
 /// As [`forward_head`].
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
 unsafe fn forward_task(h: Head, out: *mut f32) {
-    unsafe { forward_head(h, out) }
+    // SAFETY: the caller's contract.
+    unsafe {
+        if selected_target!().supports_feature_str("fma") {
+            forward_head::<true>(h, out)
+        } else {
+            forward_head::<false>(h, out)
+        }
+    }
 }
 
 /// One head's backward (same targets).
@@ -406,7 +421,14 @@ unsafe fn forward_task(h: Head, out: *mut f32) {
 /// As [`backward_head`].
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
 unsafe fn backward_task(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
-    unsafe { backward_head(h, dq, dk, dv) }
+    // SAFETY: the caller's contract.
+    unsafe {
+        if selected_target!().supports_feature_str("fma") {
+            backward_head::<true>(h, dq, dk, dv)
+        } else {
+            backward_head::<false>(h, dq, dk, dv)
+        }
+    }
 }
 
 /// `t` itself if its last dim has unit stride and no stride is negative

@@ -24,6 +24,7 @@ use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, Tensor
 use burn::prelude::*;
 use burn::tensor::DType;
 use multiversion::multiversion;
+use multiversion::target::selected_target;
 use std::mem::MaybeUninit;
 
 use super::extension::{
@@ -75,20 +76,41 @@ const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
 /// 1 / sqrt(2 pi)
 const INV_SQRT_2PI: f32 = 0.398_942_3;
 
-/// `exp(x)` for `x <= 0` (Cephes' polynomial after range reduction, relative
-/// error about 1e-7); flushes to 0 below -87.
+/// `a * b + c`, as one fused multiply-add where `FMA` says the target has
+/// the instruction (the kernels' multiversioned clones pass
+/// `selected_target!().supports_feature_str("fma")`). Rust never contracts
+/// `a * b + c` by itself, and `mul_add` without the instruction is a libm
+/// call, hence the flag.
 #[inline(always)]
-pub(crate) fn exp_nonpos(x: f32) -> f32 {
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// `exp(x)` for `x <= 0` (Cephes' polynomial after range reduction, relative
+/// error about 1e-7); flushes to 0 below -87. `FMA`: see [`madd`].
+#[inline(always)]
+pub(crate) fn exp_nonpos<const FMA: bool>(x: f32) -> f32 {
+    let m = madd::<FMA>;
     let x = x.max(-87.0);
     // n = round(x / ln 2) via the 1.5 * 2^23 trick (vectorises without SSE4.1).
-    let t = x * std::f32::consts::LOG2_E + 12_582_912.0;
+    let t = m(x, std::f32::consts::LOG2_E, 12_582_912.0);
     let n = t - 12_582_912.0;
-    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5;
-    let e = p * r * r + r + 1.0;
+    let r = m(n, 2.121_944_4e-4, m(n, -0.693_359_4, x));
+    let p = m(1.987_569_1e-4, r, 1.398_199_9e-3);
+    let p = m(
+        m(
+            m(m(p, r, 8.333_452e-3), r, 4.166_579_6e-2),
+            r,
+            1.666_666_5e-1,
+        ),
+        r,
+        0.5,
+    );
+    let e = m(p, r * r, r + 1.0);
     // The low bits of t hold n as an integer: 2^n without a float-to-int
     // conversion (whose saturating semantics would block vectorisation).
     let n_int = t.to_bits().wrapping_sub(0x4B40_0000);
@@ -97,35 +119,45 @@ pub(crate) fn exp_nonpos(x: f32) -> f32 {
 
 /// `(erf(x / sqrt 2), exp(-x^2 / 2))`, Abramowitz and Stegun 7.1.26.
 #[inline(always)]
-fn erf_and_gauss(x: f32) -> (f32, f32) {
+fn erf_and_gauss<const FMA: bool>(x: f32) -> (f32, f32) {
+    let m = madd::<FMA>;
     let z = x * FRAC_1_SQRT_2;
     let a = z.abs();
-    let t = 1.0 / (1.0 + 0.327_591_1 * a);
-    let poly = t
-        * (0.254_829_6
-            + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152 + t * 1.061_405_4))));
-    let g = exp_nonpos(-a * a);
-    ((1.0 - poly * g).copysign(z), g)
+    let t = 1.0 / m(0.327_591_1, a, 1.0);
+    let poly = m(
+        m(m(1.061_405_4, t, -1.453_152), t, 1.421_413_8),
+        t,
+        -0.284_496_74,
+    );
+    let poly = t * m(poly, t, 0.254_829_6);
+    let g = exp_nonpos::<FMA>(-a * a);
+    (m(-poly, g, 1.0).copysign(z), g)
 }
 
 /// `out = gelu(x + bias)` for rows of `bias.len()` values.
 #[inline(always)]
-fn gelu_rows(x: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
+fn gelu_rows<const FMA: bool>(x: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
     for (o, x) in out
         .chunks_exact_mut(bias.len())
         .zip(x.chunks_exact(bias.len()))
     {
         for ((o, &v), &b) in o.iter_mut().zip(x).zip(bias) {
             let v = v + b;
-            let (erf, _) = erf_and_gauss(v);
-            o.write(0.5 * v * (1.0 + erf));
+            let (erf, _) = erf_and_gauss::<FMA>(v);
+            let half = 0.5 * v;
+            o.write(madd::<FMA>(half, erf, half));
         }
     }
 }
 
 /// `out = grad * gelu'(x + bias)` for rows of `bias.len()` values.
 #[inline(always)]
-fn gelu_backward_rows(x: &[f32], bias: &[f32], grad: &[f32], out: &mut [MaybeUninit<f32>]) {
+fn gelu_backward_rows<const FMA: bool>(
+    x: &[f32],
+    bias: &[f32],
+    grad: &[f32],
+    out: &mut [MaybeUninit<f32>],
+) {
     let d = bias.len();
     for ((o, x), g) in out
         .chunks_exact_mut(d)
@@ -134,8 +166,9 @@ fn gelu_backward_rows(x: &[f32], bias: &[f32], grad: &[f32], out: &mut [MaybeUni
     {
         for (((o, &v), &g), &b) in o.iter_mut().zip(x).zip(g).zip(bias) {
             let v = v + b;
-            let (erf, gauss) = erf_and_gauss(v);
-            o.write(g * (0.5 * (1.0 + erf) + v * INV_SQRT_2PI * gauss));
+            let (erf, gauss) = erf_and_gauss::<FMA>(v);
+            let m = madd::<FMA>;
+            o.write(g * m(0.5, erf, m(v * INV_SQRT_2PI, gauss, 0.5)));
         }
     }
 }
@@ -144,13 +177,21 @@ fn gelu_backward_rows(x: &[f32], bias: &[f32], grad: &[f32], out: &mut [MaybeUni
 /// baseline and picked at run time.
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
 fn gelu_chunk(x: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
-    gelu_rows(x, bias, out)
+    if selected_target!().supports_feature_str("fma") {
+        gelu_rows::<true>(x, bias, out)
+    } else {
+        gelu_rows::<false>(x, bias, out)
+    }
 }
 
 /// GELU's backward of whole rows (same targets).
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
 fn backward_chunk(x: &[f32], bias: &[f32], g: &[f32], out: &mut [MaybeUninit<f32>]) {
-    gelu_backward_rows(x, bias, g, out)
+    if selected_target!().supports_feature_str("fma") {
+        gelu_backward_rows::<true>(x, bias, g, out)
+    } else {
+        gelu_backward_rows::<false>(x, bias, g, out)
+    }
 }
 
 impl GeluOps for Flex {
@@ -244,6 +285,9 @@ mod tests {
     use super::*;
     use burn::tensor::Distribution;
 
+    type Forward = fn(&[f32], &[f32], &mut [MaybeUninit<f32>]);
+    type Backward = fn(&[f32], &[f32], &[f32], &mut [MaybeUninit<f32>]);
+
     fn reference(x: f64) -> (f64, f64) {
         let erf = libm_erf(x / std::f64::consts::SQRT_2);
         let cdf = 0.5 * (1.0 + erf);
@@ -278,11 +322,30 @@ mod tests {
         // +-0.3 (the kernels see x + bias).
         let bias: Vec<f32> = (0..4001).map(|j| (j % 7) as f32 * 0.1 - 0.3).collect();
         let xs: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.006).collect();
+        // The dispatching kernels (this CPU's clone) and both formulas,
+        // with and without fused multiply-adds, whatever this CPU has.
+        let variants: [(&str, Forward, Backward); 3] = [
+            ("dispatched", gelu_chunk, backward_chunk),
+            ("fma", gelu_rows::<true>, gelu_backward_rows::<true>),
+            ("no fma", gelu_rows::<false>, gelu_backward_rows::<false>),
+        ];
+        for (name, forward, backward) in variants {
+            check_against_exact_formula(name, forward, backward, &xs, &bias);
+        }
+    }
+
+    fn check_against_exact_formula(
+        name: &str,
+        forward: Forward,
+        backward: Backward,
+        xs: &[f32],
+        bias: &[f32],
+    ) {
         let mut y = vec![MaybeUninit::new(0f32); xs.len()];
         let g = vec![1f32; xs.len()];
         let mut dy = vec![MaybeUninit::new(0f32); xs.len()];
-        gelu_chunk(&xs, &bias, &mut y);
-        backward_chunk(&xs, &bias, &g, &mut dy);
+        forward(xs, bias, &mut y);
+        backward(xs, bias, &g, &mut dy);
         // SAFETY: initialised above (and overwritten by the kernels).
         let (y, dy) = unsafe {
             (
@@ -290,16 +353,16 @@ mod tests {
                 dy.iter().map(|v| v.assume_init()).collect::<Vec<f32>>(),
             )
         };
-        for (((&x, &b), &v), &d) in xs.iter().zip(&bias).zip(&y).zip(&dy) {
+        for (((&x, &b), &v), &d) in xs.iter().zip(bias).zip(&y).zip(&dy) {
             let x = x + b;
             let (want, dwant) = reference(x as f64);
             assert!(
                 (v as f64 - want).abs() < 5e-6,
-                "gelu({x}) = {v}, want {want}"
+                "{name}: gelu({x}) = {v}, want {want}"
             );
             assert!(
                 (d as f64 - dwant).abs() < 5e-6,
-                "gelu'({x}) = {d}, want {dwant}"
+                "{name}: gelu'({x}) = {d}, want {dwant}"
             );
         }
     }
