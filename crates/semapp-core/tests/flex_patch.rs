@@ -406,3 +406,138 @@ fn conv2d_outputs_and_weight_gradients_match_the_formula() {
         }
     }
 }
+
+/// Training-mode batch norm of `[b, c, plane]` values in f64: output,
+/// and the gradients of `sum(y * g)` with respect to x, gamma and beta.
+#[allow(clippy::type_complexity)]
+fn batch_norm_reference(
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    g: &[f32],
+    (b, c, plane): (usize, usize, usize),
+    eps: f64,
+) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    let n = (b * plane) as f64;
+    let at = |bi: usize, ci: usize, i: usize| (bi * c + ci) * plane + i;
+    let (mut y, mut dx) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+    let (mut dgamma, mut dbeta) = (vec![0.0; c], vec![0.0; c]);
+    for ci in 0..c {
+        let idx: Vec<usize> = (0..b)
+            .flat_map(|bi| (0..plane).map(move |i| at(bi, ci, i)))
+            .collect();
+        let mean = idx.iter().map(|&k| f64::from(x[k])).sum::<f64>() / n;
+        let var = idx
+            .iter()
+            .map(|&k| (f64::from(x[k]) - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        let inv = 1.0 / (var + eps).sqrt();
+        let xhat = |k: usize| (f64::from(x[k]) - mean) * inv;
+        for &k in &idx {
+            y[k] = xhat(k) * f64::from(gamma[ci]) + f64::from(beta[ci]);
+            dbeta[ci] += f64::from(g[k]);
+            dgamma[ci] += f64::from(g[k]) * xhat(k);
+        }
+        for &k in &idx {
+            dx[k] = f64::from(gamma[ci])
+                * inv
+                * (f64::from(g[k]) - dbeta[ci] / n - xhat(k) * dgamma[ci] / n);
+        }
+    }
+    (y, dx, dgamma, dbeta)
+}
+
+#[test]
+fn batch_norm_matches_the_formula_in_training_and_inference() {
+    // Above the thread-pool threshold or not, planes of 1 and 33 values, a
+    // rank-3 input, and a permuted (non-contiguous) input that takes burn's
+    // decomposed path.
+    let device = Device::flex().autodiff();
+    let eps = 1e-5;
+    for (b, c, h, w, permuted) in [
+        (3, 5, 7, 9, false),
+        (32, 20, 24, 24, false),
+        (4, 3, 1, 1, false),
+        (2, 4, 3, 11, true),
+    ] {
+        let plane = h * w;
+        let what = format!(
+            "[{b}, {c}, {h}, {w}]{}",
+            if permuted { " permuted" } else { "" }
+        );
+        // Offset values: a mean far from 0 tests the variance's centring.
+        let xv: Vec<f32> = values(b * c * plane, 41)
+            .iter()
+            .map(|v| 3.0 + 2.0 * v)
+            .collect();
+        let gamma: Vec<f32> = values(c, 42).iter().map(|v| 1.0 + v).collect();
+        let beta = values(c, 43);
+        let gv = values(b * c * plane, 44);
+        let x = if permuted {
+            // The same [b, c, h, w] values, stored as [c, b, h, w].
+            let mut stored = vec![0.0; xv.len()];
+            for (k, &v) in xv.iter().enumerate() {
+                let (bi, ci, i) = (k / (c * plane), k / plane % c, k % plane);
+                stored[(ci * b + bi) * plane + i] = v;
+            }
+            Tensor::<4>::from_data(TensorData::new(stored, [c, b, h, w]), &device).swap_dims(0, 1)
+        } else {
+            Tensor::<4>::from_data(TensorData::new(xv.clone(), [b, c, h, w]), &device)
+        }
+        .require_grad();
+        let mut bn = burn::nn::BatchNormConfig::new(c).init(&device);
+        bn.gamma = burn::module::Param::from_tensor(
+            Tensor::from_data(TensorData::new(gamma.clone(), [c]), &device).require_grad(),
+        );
+        bn.beta = burn::module::Param::from_tensor(
+            Tensor::from_data(TensorData::new(beta.clone(), [c]), &device).require_grad(),
+        );
+        let y = bn.forward(x.clone());
+        let g = Tensor::<4>::from_data(TensorData::new(gv.clone(), [b, c, h, w]), &device);
+        let grads = (y.clone() * g).sum().backward();
+        let (want_y, want_dx, want_dgamma, want_dbeta) =
+            batch_norm_reference(&xv, &gamma, &beta, &gv, (b, c, plane), eps);
+        let close = |name: &str, got: Vec<f32>, want: &[f64], tol: f64| {
+            assert_eq!(got.len(), want.len(), "{what} {name}");
+            for (i, (&a, &e)) in got.iter().zip(want).enumerate() {
+                assert!(
+                    (f64::from(a) - e).abs() <= tol * (1.0 + e.abs()),
+                    "{what} {name}[{i}]: {a} vs {e}"
+                );
+            }
+        };
+        close("y", read(y), &want_y, 1e-5);
+        close("dx", read(x.grad(&grads).expect("x grad")), &want_dx, 1e-4);
+        let dgamma = read(bn.gamma.val().grad(&grads).expect("gamma grad"));
+        let dbeta = read(bn.beta.val().grad(&grads).expect("beta grad"));
+        close("dgamma", dgamma, &want_dgamma, 1e-4);
+        close("dbeta", dbeta, &want_dbeta, 1e-4);
+        // The running statistics moved a tenth of the way from (0, 1) to
+        // the batch's mean and biased variance; inference normalises with
+        // them.
+        let (mean, var): (Vec<f64>, Vec<f64>) = (0..c)
+            .map(|ci| {
+                let vals: Vec<f64> = (0..b * plane)
+                    .map(|k| f64::from(xv[(k / plane * c + ci) * plane + k % plane]))
+                    .collect();
+                let m = vals.iter().sum::<f64>() / vals.len() as f64;
+                let v = vals.iter().map(|x| (x - m).powi(2)).sum::<f64>() / vals.len() as f64;
+                (0.1 * m, 0.9 + 0.1 * v)
+            })
+            .unzip();
+        let plain = Device::flex();
+        let bn = bn.valid();
+        let xs = Tensor::<4>::from_data(TensorData::new(xv.clone(), [b, c, h, w]), &plain);
+        let want: Vec<f64> = xv
+            .iter()
+            .enumerate()
+            .map(|(k, &v)| {
+                let ci = k / plane % c;
+                (f64::from(v) - mean[ci]) / (var[ci] + eps).sqrt() * f64::from(gamma[ci])
+                    + f64::from(beta[ci])
+            })
+            .collect();
+        close("inference y", read(bn.forward(xs)), &want, 1e-5);
+    }
+}
