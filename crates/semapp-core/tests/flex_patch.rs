@@ -541,3 +541,61 @@ fn batch_norm_matches_the_formula_in_training_and_inference() {
         close("inference y", read(bn.forward(xs)), &want, 1e-5);
     }
 }
+
+#[test]
+fn large_bernoulli_tensors_are_seeded_masks_with_the_right_rate() {
+    // 640 x 512 values (above the threshold: 20 chunks of 16 Ki) and
+    // 655,361 (an odd count: the last element takes half a hash).
+    use burn::tensor::Distribution;
+    let device = Device::flex();
+    for n in [ROWS * COLS, 655_361] {
+        for p in [0.0, 0.651, 1.0] {
+            device.seed(7);
+            let a = read(Tensor::<1>::random(
+                [n],
+                Distribution::Bernoulli(p),
+                &device,
+            ));
+            device.seed(7);
+            let b = read(Tensor::<1>::random(
+                [n],
+                Distribution::Bernoulli(p),
+                &device,
+            ));
+            assert_eq!(a, b, "n {n}, p {p}: the same seed gives the same mask");
+            assert!(a.iter().all(|&v| v == 0.0 || v == 1.0), "n {n}, p {p}: 0/1");
+            let rate = a.iter().sum::<f32>() as f64 / n as f64;
+            // 7 standard deviations of the mean of n Bernoulli draws.
+            let tol = 7.0 * (0.651f64 * 0.349 / n as f64).sqrt();
+            assert!((rate - p).abs() <= tol, "n {n}, p {p}: rate {rate}");
+            // Neighbours (the two halves of one hash) are independent: both
+            // set at rate p^2.
+            let both = a
+                .chunks_exact(2)
+                .filter(|c| c[0] == 1.0 && c[1] == 1.0)
+                .count();
+            let both = both as f64 / (n / 2) as f64;
+            assert!(
+                (both - p * p).abs() <= 2.0 * tol,
+                "n {n}, p {p}: pairs {both}"
+            );
+        }
+        device.seed(8);
+        let c = read(Tensor::<1>::random(
+            [n],
+            Distribution::Bernoulli(0.5),
+            &device,
+        ));
+        device.seed(9);
+        let d = read(Tensor::<1>::random(
+            [n],
+            Distribution::Bernoulli(0.5),
+            &device,
+        ));
+        let same = c.iter().zip(&d).filter(|(x, y)| x == y).count() as f64 / n as f64;
+        assert!(
+            (same - 0.5).abs() < 0.01,
+            "n {n}: other seeds, other masks ({same})"
+        );
+    }
+}
