@@ -8,6 +8,7 @@ pub mod densenet;
 mod extension;
 pub mod gelu;
 pub mod layer_norm;
+pub mod linear;
 pub mod residual;
 pub mod vit;
 

@@ -14,7 +14,6 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
-use burn::tensor::module::linear;
 use burn::tensor::{Distribution, Int};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -23,6 +22,7 @@ use serde::{Deserialize, Serialize};
 use super::attention::attention;
 use super::gelu::gelu;
 use super::layer_norm::layer_norm;
+use super::linear::{apply_linear, linear_layer};
 use super::residual::residual_add;
 use super::ModelsError;
 
@@ -257,10 +257,7 @@ impl SelfAttention {
     /// merged), then `proj` with its bias added in the residual pass.
     fn forward_residual(&self, x: Tensor<3>, x_norm: Tensor<3>) -> Tensor<3> {
         let [b, n, d] = x_norm.dims();
-        let qkv = self
-            .qkv
-            .forward(x_norm)
-            .reshape([b, n, 3, self.heads, d / self.heads]);
+        let qkv = apply_linear(&self.qkv, x_norm).reshape([b, n, 3, self.heads, d / self.heads]);
         let heads = attention(qkv).reshape([b, n, d]);
         with_bias_in_residual(&self.proj, x, heads)
     }
@@ -269,7 +266,7 @@ impl SelfAttention {
 /// `x + linear(h)`, the layer's bias added in the residual pass instead of
 /// a pass of its own.
 fn with_bias_in_residual(layer: &Linear, x: Tensor<3>, h: Tensor<3>) -> Tensor<3> {
-    let y = linear(h, layer.weight.val(), None);
+    let y = linear_layer(h, layer.weight.val(), None);
     match &layer.bias {
         Some(bias) => residual_add(x, y, bias.val()),
         None => x + y,
@@ -302,7 +299,7 @@ impl Block {
         let x_norm = layer_norm(&self.norm1, x.clone(), LN_EPS);
         let x = self.attn.forward_residual(x, x_norm);
         // fc1's bias goes into the GELU pass, fc2's into the residual pass.
-        let hidden = linear(
+        let hidden = linear_layer(
             layer_norm(&self.norm2, x.clone(), LN_EPS),
             self.fc1.weight.val(),
             None,
@@ -404,12 +401,17 @@ impl Vit {
         let rows = x
             .reshape([b, c, gh, p, gw, p])
             .permute([0, 2, 4, 1, 3, 5])
-            .reshape([b, gh * gw, c * p * p]);
+            // One [B L, C p p] matrix: burn folds the batch of a `linear`
+            // into its rows only when the rows per sample (64 patches here)
+            // tile badly, and otherwise differentiates a batched product
+            // against the broadcast kernel: B weight gradients of [C p p, D]
+            // summed on one thread (3.2 % of a semapp2-tiny training step).
+            .reshape([b * gh * gw, c * p * p]);
         let kernel = self.patch_embed.weight.val(); // [D, C, p, p]
         let d = kernel.dims()[0];
         let weight = kernel.reshape([d, c * p * p]).transpose();
         let bias = self.patch_embed.bias.as_ref().map(|b| b.val());
-        linear(rows, weight, bias)
+        linear_layer(rows, weight, bias).reshape([b, gh * gw, d])
     }
 
     fn encode(&self, x: Tensor<4>, mask: Option<&PatchMask>) -> Tensor<3> {
@@ -432,7 +434,7 @@ impl Vit {
 
     fn decode(&self, latent: Tensor<3>, mask: Option<&PatchMask>) -> Tensor<3> {
         let device = latent.device();
-        let x = self.decoder_embed.forward(latent); // [B, 1+keep, Dd]
+        let x = apply_linear(&self.decoder_embed, latent); // [B, 1+keep, Dd]
         let [b, n, dd] = x.dims();
         let l = self.grid * self.grid;
         let x = match mask {
@@ -456,9 +458,10 @@ impl Vit {
         for blk in &self.decoder_blocks {
             x = blk.forward(x);
         }
-        let x = self
-            .decoder_pred
-            .forward(layer_norm(&self.decoder_norm, x, LN_EPS));
+        let x = apply_linear(
+            &self.decoder_pred,
+            layer_norm(&self.decoder_norm, x, LN_EPS),
+        );
         x.narrow(1, 1, l)
     }
 
