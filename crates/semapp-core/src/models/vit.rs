@@ -401,17 +401,12 @@ impl Vit {
         let rows = x
             .reshape([b, c, gh, p, gw, p])
             .permute([0, 2, 4, 1, 3, 5])
-            // One [B L, C p p] matrix: burn folds the batch of a `linear`
-            // into its rows only when the rows per sample (64 patches here)
-            // tile badly, and otherwise differentiates a batched product
-            // against the broadcast kernel: B weight gradients of [C p p, D]
-            // summed on one thread (3.2 % of a semapp2-tiny training step).
-            .reshape([b * gh * gw, c * p * p]);
+            .reshape([b, gh * gw, c * p * p]);
         let kernel = self.patch_embed.weight.val(); // [D, C, p, p]
         let d = kernel.dims()[0];
         let weight = kernel.reshape([d, c * p * p]).transpose();
         let bias = self.patch_embed.bias.as_ref().map(|b| b.val());
-        linear_layer(rows, weight, bias).reshape([b, gh * gw, d])
+        linear_layer(rows, weight, bias)
     }
 
     fn encode(&self, x: Tensor<4>, mask: Option<&PatchMask>) -> Tensor<3> {
