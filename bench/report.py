@@ -3,13 +3,18 @@
 
     python bench/report.py WORK_DIR OUT_DIR
 
-Reads WORK_DIR/semapp_*.json, torch_*.json, parity.json and meta.json (all
-written by bench/run.sh), prints the table and writes OUT_DIR/latest.json
-and OUT_DIR/latest.md. Standard library only.
+Reads WORK_DIR/semapp_*.json, torch_*.json (one file per row and round,
+`semapp_r<round>_<row>.json`), parity.json and meta.json (all written by
+bench/run.sh), prints the table and writes OUT_DIR/latest.json and
+OUT_DIR/latest.md. With several rounds each side's time is the median of its
+round medians and the ratio the median of the per-round ratios, with their
+range. Standard library only.
 """
 
 import json
 import pathlib
+import re
+import statistics
 import sys
 
 LABELS = [
@@ -26,13 +31,33 @@ LABELS = [
 
 
 def load_rows(work, prefix):
+    """Rows by id, each a list of that row's results in round order."""
     rows, meta = {}, {}
-    for f in sorted(work.glob(f"{prefix}_*.json")):
+
+    def round_of(f):
+        m = re.match(rf"{prefix}_r(\d+)_", f.name)
+        return int(m.group(1)) if m else 1
+
+    for f in sorted(work.glob(f"{prefix}_*.json"), key=lambda f: (round_of(f), f.name)):
         d = json.loads(f.read_text())
         meta = {k: v for k, v in d.items() if k != "rows"}
         for r in d["rows"]:
-            rows[r["id"]] = r
+            rows.setdefault(r["id"], []).append(r)
     return rows, meta
+
+
+def combined(results):
+    """One side's rounds of a row as one result: the first round's fields,
+    the median of the round medians, and crops/s at that median."""
+    if not results:
+        return None
+    r = dict(results[0])
+    r["median"] = statistics.median(x["median"] for x in results)
+    if "crops_per_s" in r:
+        r["crops_per_s"] = results[0]["crops_per_s"] * results[0]["median"] / r["median"]
+    if len(results) > 1:
+        r["round_medians"] = [x["median"] for x in results]
+    return r
 
 
 def fmt_time(r):
@@ -55,9 +80,13 @@ def main():
     for rid, label in LABELS:
         if rid not in rust and rid not in torch:
             continue
-        r, t = rust.get(rid), torch.get(rid)
-        ratio = r["median"] / t["median"] if r and t else None
-        table.append({"id": rid, "label": label, "pytorch": t, "semapp": r, "ratio": ratio})
+        rs, ts = rust.get(rid, []), torch.get(rid, [])
+        ratios = [a["median"] / b["median"] for a, b in zip(rs, ts)]
+        table.append({
+            "id": rid, "label": label, "pytorch": combined(ts), "semapp": combined(rs),
+            "ratio": statistics.median(ratios) if ratios else None,
+            "round_ratios": ratios,
+        })
     lines = [
         f"semapp vs PyTorch, {meta.get('date', '?')}",
         f"CPU: {meta.get('cpu', rmeta.get('cpu', '?'))}, {meta.get('cores', '?')} cores "
@@ -72,22 +101,32 @@ def main():
     ]
     for e in table:
         r = e["ratio"]
-        ratio = "n/a" if r is None else f"{r:.2f}" if r >= 0.1 else f"{r:.4f}"
+        fmt = lambda v: f"{v:.2f}" if v >= 0.1 else f"{v:.4f}"
+        ratio = "n/a" if r is None else fmt(r)
+        if len(e["round_ratios"]) > 1:
+            lo, hi = min(e["round_ratios"]), max(e["round_ratios"])
+            ratio += f" ({fmt(lo)}-{fmt(hi)}, {len(e['round_ratios'])} rounds)"
         lines.append(f"| {e['label']} | {fmt_time(e['pytorch'])} | {fmt_time(e['semapp'])} | {ratio} |")
     lines.append("")
     lines.append("Ratio < 1: semapp is faster. Medians after warm-up; every run's time is in latest.json.")
+    if meta.get("rounds", 1) > 1:
+        lines.append(
+            f"{meta['rounds']} rounds, each running every row on both sides in turn: times are the "
+            "medians of the round medians, ratios the median (range) of the per-round ratios."
+        )
     for p in parity:
         lines.append(
             f"Parity {p['model']}: max |burn - torch| = {p['max_abs_diff']:.2e} "
             f"(tolerance {p['tolerance']:g}) {'OK' if p['ok'] else 'FAIL'}"
         )
-    if "ground_truth" in torch and "max_abs_diff_vs_semapp" in torch["ground_truth"]:
-        g = torch["ground_truth"]
+    first = lambda rows, rid: rows.get(rid, [{}])[0]
+    if "max_abs_diff_vs_semapp" in first(torch, "ground_truth"):
+        g = first(torch, "ground_truth")
         lines.append(
             f"Ground truth: numpy occupancy vs semapp max abs diff {g['max_abs_diff_vs_semapp']:.2e} "
             f"(grid max {g['max_value']:.2e}); EMD values: semapp "
-            f"{rust.get('spatial_emd', {}).get('emd_m', float('nan')):.6f} m, POT "
-            f"{torch.get('spatial_emd', {}).get('emd_m', float('nan')):.6f} m"
+            f"{first(rust, 'spatial_emd').get('emd_m', float('nan')):.6f} m, POT "
+            f"{first(torch, 'spatial_emd').get('emd_m', float('nan')):.6f} m"
         )
     text = "\n".join(lines)
     print(text)

@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
 # semapp vs PyTorch, side by side: the one command of docs/performance.md.
 #
-#   bench/run.sh [--quick] [--rows id1,id2]
+#   bench/run.sh [--quick] [--rows id1,id2] [--rounds N]
 #
 # Creates bench/.venv (PyTorch, numpy, POT, pandas from PyPI; first run only),
 # builds the release benchmark, writes the shared inputs into a temporary
 # directory, checks numerical parity of the two implementations, then runs
 # every row on both sides, alternating (semapp, PyTorch, next row ...) so that
 # both see the same machine load, and prints the table. Results:
-# bench/results/latest.{json,md}.
+# bench/results/latest.{json,md}. --rounds N (default 1) repeats the
+# alternating loop N times; the table then gives each side's median of its
+# N medians and the median (and range) of the N per-round ratios, which a
+# slow minute on a shared machine moves far less than one round's ratio.
 #
 # Environment: BENCH_THREADS (default 2) threads on both sides;
 # OMP_WAIT_POLICY (default PASSIVE: PyTorch's OpenMP workers otherwise spin
@@ -18,15 +21,21 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 QUICK=""
+ROUNDS=1
 ROWS="train_semapp2_tiny,infer_semapp2_tiny,predict_map_semapp2_tiny,spatial_emd,ground_truth,train_semapp2_small,infer_semapp2_small,train_semapp_cnn31,infer_semapp_cnn31"
 while [ $# -gt 0 ]; do
     case "$1" in
         --quick) QUICK="--quick" ;;
         --rows) ROWS="$2"; shift ;;
-        *) echo "usage: bench/run.sh [--quick] [--rows a,b]" >&2; exit 2 ;;
+        --rounds) ROUNDS="$2"; shift ;;
+        *) echo "usage: bench/run.sh [--quick] [--rows a,b] [--rounds N]" >&2; exit 2 ;;
     esac
     shift
 done
+if ! [[ "$ROUNDS" =~ ^[1-9][0-9]*$ ]]; then
+    echo "bench/run.sh: --rounds needs a positive integer, got '$ROUNDS'" >&2
+    exit 2
+fi
 
 THREADS="${BENCH_THREADS:-2}"
 export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
@@ -61,13 +70,16 @@ cat >"$WORK/meta.json" <<EOF
 {"date": "$(date -u +%Y-%m-%dT%H:%MZ)",
  "cpu": "$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //')",
  "cores": $(nproc), "flags": "$flags", "omp_wait_policy": "$OMP_WAIT_POLICY",
- "load_before": "$(load)", "command": "bench/run.sh $QUICK --rows $ROWS"}
+ "load_before": "$(load)", "rounds": $ROUNDS,
+ "command": "bench/run.sh $QUICK --rows $ROWS --rounds $ROUNDS"}
 EOF
 
-for row in ${ROWS//,/ }; do
-    echo "== $row"
-    "$BIN" --work "$WORK" --threads "$THREADS" --rows "$row" $QUICK >"$WORK/semapp_$row.json"
-    (cd bench/pytorch && "../../$PY" bench_torch.py --work "$WORK" --threads "$THREADS" --rows "$row" $QUICK) >"$WORK/torch_$row.json"
+for round in $(seq "$ROUNDS"); do
+    for row in ${ROWS//,/ }; do
+        echo "== $row (round $round of $ROUNDS)"
+        "$BIN" --work "$WORK" --threads "$THREADS" --rows "$row" $QUICK >"$WORK/semapp_r${round}_$row.json"
+        (cd bench/pytorch && "../../$PY" bench_torch.py --work "$WORK" --threads "$THREADS" --rows "$row" $QUICK) >"$WORK/torch_r${round}_$row.json"
+    done
 done
 
 "$PY" - "$WORK/meta.json" "$(load)" <<'EOF'
