@@ -135,6 +135,35 @@ pub(crate) unsafe fn filled_by_chunks_with<const N: usize, R: Send>(
     (tensor, values)
 }
 
+/// Runs `kernel` over `t`'s values in place, `chunk` elements at a time on
+/// the rayon pool (the last run shorter), with the same runs of every input,
+/// if `t` is the only reference to its buffer and holds exactly its
+/// elements from offset 0; else leaves `t` alone and returns false. The
+/// inputs must hold at least as many values as `t`.
+pub(crate) fn update_in_place<const N: usize>(
+    t: &mut FloatTensor<Flex>,
+    chunk: usize,
+    inputs: [&[f32]; N],
+    kernel: impl Fn([&[f32]; N], &mut [f32]) + Sync,
+) -> bool {
+    let n = t.shape().num_elements();
+    let whole = t.dtype() == DType::F32
+        && t.is_contiguous()
+        && t.layout().start_offset() == 0
+        && t.bytes().len() == n * std::mem::size_of::<f32>();
+    if !whole {
+        return false;
+    }
+    let Some(values) = t.try_storage_mut::<f32>() else {
+        return false;
+    };
+    values
+        .par_chunks_mut(chunk)
+        .enumerate()
+        .for_each(|(i, run)| kernel(inputs.map(|s| &s[i * chunk..i * chunk + run.len()]), run));
+    true
+}
+
 /// `acc += part` for each part, in order (per-chunk partial sums of a
 /// parameter's gradient added in a fixed order).
 pub(crate) fn add_in_order<'a>(acc: &mut [f32], parts: impl IntoIterator<Item = &'a [f32]>) {

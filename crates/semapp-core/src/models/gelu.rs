@@ -30,7 +30,7 @@ use std::mem::MaybeUninit;
 
 use super::extension::{
     add_bias_row, add_in_order, bias_row_grad, contiguous, filled_by_chunks, filled_by_chunks_with,
-    fits_bias_rows, rows_chunk,
+    fits_bias_rows, rows_chunk, update_in_place,
 };
 
 /// `gelu(x + bias)`, the bias (`[d]`) broadcast over the rows of `x`
@@ -138,6 +138,14 @@ fn erf_and_gauss<const FMA: bool>(x: f32) -> (f32, f32) {
     (m(-poly, g, 1.0).copysign(z), g)
 }
 
+/// `gelu(v)` = `0.5 v (1 + erf(v / sqrt 2))`.
+#[inline(always)]
+fn gelu_of<const FMA: bool>(v: f32) -> f32 {
+    let (erf, _) = erf_and_gauss::<FMA>(v);
+    let half = 0.5 * v;
+    madd::<FMA>(half, erf, half)
+}
+
 /// `out = gelu(x + bias)` for rows of `bias.len()` values.
 #[inline(always)]
 fn gelu_rows<const FMA: bool>(x: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
@@ -146,10 +154,17 @@ fn gelu_rows<const FMA: bool>(x: &[f32], bias: &[f32], out: &mut [MaybeUninit<f3
         .zip(x.chunks_exact(bias.len()))
     {
         for ((o, &v), &b) in o.iter_mut().zip(x).zip(bias) {
-            let v = v + b;
-            let (erf, _) = erf_and_gauss::<FMA>(v);
-            let half = 0.5 * v;
-            o.write(madd::<FMA>(half, erf, half));
+            o.write(gelu_of::<FMA>(v + b));
+        }
+    }
+}
+
+/// `x = gelu(x + bias)` in place, for rows of `bias.len()` values.
+#[inline(always)]
+fn gelu_rows_in_place<const FMA: bool>(x: &mut [f32], bias: &[f32]) {
+    for row in x.chunks_exact_mut(bias.len()) {
+        for (v, &b) in row.iter_mut().zip(bias) {
+            *v = gelu_of::<FMA>(*v + b);
         }
     }
 }
@@ -194,6 +209,16 @@ fn gelu_chunk(x: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
     }
 }
 
+/// [`gelu_chunk`] in place (same targets).
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn gelu_chunk_in_place(x: &mut [f32], bias: &[f32]) {
+    if selected_target!().supports_feature_str("fma") {
+        gelu_rows_in_place::<true>(x, bias)
+    } else {
+        gelu_rows_in_place::<false>(x, bias)
+    }
+}
+
 /// GELU's backward of whole rows (same targets).
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
 fn backward_chunk(
@@ -215,16 +240,19 @@ impl GeluOps for Flex {
         if !fits_bias_rows(&x, &bias) {
             return Flex::gelu(add_bias_row::<Flex>(x, bias));
         }
-        let (x, bias) = (contiguous(x), contiguous(bias));
-        let src = x.as_slice::<f32>().expect("contiguous f32");
+        let (mut x, bias) = (contiguous(x), contiguous(bias));
         let b = bias.as_slice::<f32>().expect("contiguous f32");
+        let chunk = rows_chunk(b.len());
+        // Inference owns the product's output (autodiff keeps its own
+        // reference for the backward): overwrite it instead of streaming
+        // it into a new buffer.
+        if update_in_place(&mut x, chunk, [], |[], run| gelu_chunk_in_place(run, b)) {
+            return x;
+        }
+        let src = x.as_slice::<f32>().expect("contiguous f32");
         // SAFETY: the runs hold whole rows, and `gelu_chunk` writes every
         // element of its output run.
-        unsafe {
-            filled_by_chunks(x.shape(), rows_chunk(b.len()), [src], |[s], o| {
-                gelu_chunk(s, b, o)
-            })
-        }
+        unsafe { filled_by_chunks(x.shape(), chunk, [src], |[s], o| gelu_chunk(s, b, o)) }
     }
 
     fn gelu_erf_backward(
@@ -435,5 +463,27 @@ mod tests {
         let want = burn::tensor::activation::gelu(x.detach());
         let diff: f32 = (plain - want).abs().max().into_scalar::<f32>();
         assert!(diff < 1e-5, "unbiased forward differs by {diff}");
+    }
+
+    #[test]
+    fn inference_gelu_overwrites_only_a_tensor_it_owns() {
+        // Plain flex: a tensor passed by value with no other reference is
+        // overwritten in place; one still referenced elsewhere is not.
+        let device = Device::flex();
+        let values: Vec<f32> = (0..3 * 70 * 130)
+            .map(|i| (i % 97) as f32 / 16.0 - 3.0)
+            .collect();
+        let make =
+            || Tensor::<3>::from_data(TensorData::new(values.clone(), [3, 70, 130]), &device);
+        let bias = Tensor::<1>::random([130], Distribution::Normal(0.0, 1.0), &device);
+        let want = burn::tensor::activation::gelu(make() + bias.clone().reshape([1, 1, 130]));
+        let owned = gelu(make(), Some(bias.clone()));
+        let diff: f32 = (owned - want.clone()).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "in-place forward differs by {diff}");
+        let shared = make();
+        let out = gelu(shared.clone(), Some(bias));
+        let diff: f32 = (out - want).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "forward of a shared input differs by {diff}");
+        assert_eq!(shared.into_data().try_to_vec::<f32>().unwrap(), values);
     }
 }

@@ -22,7 +22,7 @@ use std::mem::MaybeUninit;
 
 use super::extension::{
     add_bias_row, backward3, bias_row_grad, contiguous, filled_by_chunks, fits_bias_rows,
-    rows_chunk,
+    rows_chunk, update_in_place,
 };
 
 /// `x + y + bias`, `x` and `y` of one shape `[..., d]`, `bias` `[d]`
@@ -79,6 +79,18 @@ fn add_rows(x: &[f32], y: &[f32], bias: &[f32], out: &mut [MaybeUninit<f32>]) {
     }
 }
 
+/// `y = x + y + bias` in place, for rows of `bias.len()` values (the same
+/// arithmetic as [`add_rows`]).
+#[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
+fn add_rows_in_place(y: &mut [f32], x: &[f32], bias: &[f32]) {
+    let d = bias.len();
+    for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
+        for ((y, &a), &c) in y.iter_mut().zip(x).zip(bias) {
+            *y = a + (*y + c);
+        }
+    }
+}
+
 impl ResidualOps for Flex {
     fn residual_add(
         x: FloatTensor<Flex>,
@@ -89,17 +101,21 @@ impl ResidualOps for Flex {
         if !fits_bias_rows(&y, &bias) || x.dtype() != DType::F32 || x.shape() != s {
             return by_primitives::<Flex>(x, y, bias);
         }
-        let (x, y, bias) = (contiguous(x), contiguous(y), contiguous(bias));
+        let (x, mut y, bias) = (contiguous(x), contiguous(y), contiguous(bias));
         let xs = x.as_slice::<f32>().expect("contiguous f32");
-        let ys = y.as_slice::<f32>().expect("contiguous f32");
         let bs = bias.as_slice::<f32>().expect("contiguous f32");
+        let chunk = rows_chunk(bs.len());
+        // `y` is the sublayer's product, which only inference owns (autodiff
+        // needs no copy of it: the backward passes the gradient through).
+        if update_in_place(&mut y, chunk, [xs], |[a], run| {
+            add_rows_in_place(run, a, bs)
+        }) {
+            return y;
+        }
+        let ys = y.as_slice::<f32>().expect("contiguous f32");
         // SAFETY: the runs hold whole rows, and `add_rows` writes every
         // element of its run.
-        unsafe {
-            filled_by_chunks(s, rows_chunk(bs.len()), [xs, ys], |[a, b], o| {
-                add_rows(a, b, bs, o)
-            })
-        }
+        unsafe { filled_by_chunks(s, chunk, [xs, ys], |[a, b], o| add_rows(a, b, bs, o)) }
     }
 }
 
@@ -181,5 +197,25 @@ mod tests {
             .max()
             .into_scalar::<f32>();
         assert!(diff < 1e-4, "bias gradient differs by {diff}");
+    }
+
+    #[test]
+    fn inference_residual_overwrites_only_a_sublayer_output_it_owns() {
+        // (1, 2) + (10, 20) + (100, 200) = (111, 222), per row; in place
+        // when `y` has no other reference, into a new buffer when it has.
+        let device = Device::flex();
+        let x = Tensor::<2>::from_floats([[1.0, 2.0], [3.0, 4.0]], &device);
+        let y = || Tensor::<2>::from_floats([[10.0, 20.0], [30.0, 40.0]], &device);
+        let bias = Tensor::<1>::from_floats([100.0, 200.0], &device);
+        let want = vec![111.0, 222.0, 133.0, 244.0];
+        let owned = residual_add(x.clone(), y(), bias.clone());
+        assert_eq!(owned.into_data().try_to_vec::<f32>().unwrap(), want);
+        let shared = y();
+        let out = residual_add(x, shared.clone(), bias);
+        assert_eq!(out.into_data().try_to_vec::<f32>().unwrap(), want);
+        assert_eq!(
+            shared.into_data().try_to_vec::<f32>().unwrap(),
+            vec![10.0, 20.0, 30.0, 40.0]
+        );
     }
 }
