@@ -16,8 +16,11 @@
 //! (the model's head merge is then a free reshape) and the backward writes
 //! the three gradients into one `qkv`-shaped buffer: no split, merge or
 //! gradient concatenation copies, and one projection product each way
-//! instead of three. Every other backend splits `qkv` and keeps burn's
-//! `attention`.
+//! instead of three. Under autodiff the forward keeps each head's `P`
+//! (`[batch, heads, tokens, tokens]`, 1.6 MB per semapp2-tiny block) for
+//! the backward, which then skips one of its five products and every `exp`;
+//! called on its own (as the tests do) the backward recomputes `P`. Every
+//! other backend splits `qkv` and keeps burn's `attention`.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -29,12 +32,12 @@ use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, Tensor
 use burn::prelude::*;
 use burn::tensor::module::attention as burn_attention;
 use burn::tensor::ops::AttentionModuleOptions;
-use burn::tensor::{DType, Shape, Slice};
+use burn::tensor::{DType, FloatDType, Shape, Slice, TensorData};
 use multiversion::multiversion;
 use multiversion::target::selected_target;
 use rayon::prelude::*;
 
-use super::extension::{assume_filled, lane_sum2, LANES};
+use super::extension::{assume_filled, contiguous, lane_sum2, LANES};
 
 use super::gelu::exp_nonpos;
 
@@ -48,11 +51,25 @@ pub trait AttentionOps: Backend {
         packed_by_primitives::<Self>(qkv)
     }
 
-    /// The gradient with respect to `qkv` of `sum(grad * attention(qkv))`.
+    /// [`Self::attention_packed`] and, where the backend's backward can
+    /// reuse them, the softmax probabilities `[batch, heads, tokens,
+    /// tokens]` for [`Self::attention_packed_backward`]; elsewhere an empty
+    /// tensor. (A tensor, not an `Option`: burn 0.22's extension macro does
+    /// not route optional tensor arguments.)
+    fn attention_packed_saving(qkv: FloatTensor<Self>) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let none = Self::float_zeros(Shape::new([0]), &qkv.device(), FloatDType::F32);
+        (Self::attention_packed(qkv), none)
+    }
+
+    /// The gradient with respect to `qkv` of `sum(grad * attention(qkv))`,
+    /// with the probabilities that [`Self::attention_packed_saving`] kept
+    /// (an empty tensor: recomputed).
     fn attention_packed_backward(
         qkv: FloatTensor<Self>,
+        probs: FloatTensor<Self>,
         grad: FloatTensor<Self>,
     ) -> FloatTensor<Self> {
+        let _ = probs;
         packed_backward_by_primitives::<Self>(qkv, grad)
     }
 }
@@ -347,9 +364,8 @@ impl Head {
 /// The operands must cover n x d elements at their strides, `out` n rows of
 /// d elements at row stride `out_rs` that no other task writes.
 #[inline(always)]
-unsafe fn forward_head<const FMA: bool>(h: Head, out: *mut f32) {
+unsafe fn forward_head<const FMA: bool>(h: Head, out: *mut f32, p: &mut [f32]) {
     let (n, d) = (h.n, h.d);
-    let mut p = vec![0.0f32; n * n];
     let p_mat = Mat {
         ptr: p.as_ptr(),
         rs: n as isize,
@@ -357,18 +373,35 @@ unsafe fn forward_head<const FMA: bool>(h: Head, out: *mut f32) {
     };
     // SAFETY: the caller's contract; p is n x n.
     unsafe {
-        probabilities::<FMA>(h.q, h.k, n, d, 1.0 / (d as f32).sqrt(), &mut p);
+        probabilities::<FMA>(h.q, h.k, n, d, 1.0 / (d as f32).sqrt(), p);
         product(n, d, n, out, h.out_rs, p_mat, h.v, 1.0);
     }
 }
 
+/// `saved`: this head's `P` from the forward (`n x n`), else recomputed.
+///
 /// # Safety
 /// As [`forward_head`], for each of `dq`, `dk` and `dv`.
 #[inline(always)]
-unsafe fn backward_head<const FMA: bool>(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
+unsafe fn backward_head<const FMA: bool>(
+    h: Head,
+    dq: *mut f32,
+    dk: *mut f32,
+    dv: *mut f32,
+    saved: Option<&[f32]>,
+) {
     let (n, d) = (h.n, h.d);
     let scale = 1.0 / (d as f32).sqrt();
-    let mut p = vec![0.0f32; n * n];
+    let mut computed = Vec::new();
+    let p: &[f32] = match saved {
+        Some(p) => p,
+        None => {
+            computed.resize(n * n, 0.0f32);
+            // SAFETY: the caller's contract for q and k; computed is n x n.
+            unsafe { probabilities::<FMA>(h.q, h.k, n, d, scale, &mut computed) };
+            &computed
+        }
+    };
     let mut ds = vec![0.0f32; n * n];
     let square = |buf: &[f32]| Mat {
         ptr: buf.as_ptr(),
@@ -378,9 +411,8 @@ unsafe fn backward_head<const FMA: bool>(h: Head, dq: *mut f32, dk: *mut f32, dv
     // SAFETY (all products): the caller's contract for the head operands
     // and outputs; p and ds are n x n, row-major.
     unsafe {
-        probabilities::<FMA>(h.q, h.k, n, d, scale, &mut p);
         // dV = P^T dO
-        product(n, d, n, dv, h.out_rs, square(&p).t(), h.grad, 1.0);
+        product(n, d, n, dv, h.out_rs, square(p).t(), h.grad, 1.0);
         // dP = dO V^T
         product(n, n, d, ds.as_mut_ptr(), n, h.grad, h.v.t(), 1.0);
     }
@@ -404,13 +436,13 @@ unsafe fn backward_head<const FMA: bool>(h: Head, dq: *mut f32, dk: *mut f32, dv
 /// # Safety
 /// As [`forward_head`].
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
-unsafe fn forward_task(h: Head, out: *mut f32) {
+unsafe fn forward_task(h: Head, out: *mut f32, p: &mut [f32]) {
     // SAFETY: the caller's contract.
     unsafe {
         if selected_target!().supports_feature_str("fma") {
-            forward_head::<true>(h, out)
+            forward_head::<true>(h, out, p)
         } else {
-            forward_head::<false>(h, out)
+            forward_head::<false>(h, out, p)
         }
     }
 }
@@ -420,13 +452,13 @@ unsafe fn forward_task(h: Head, out: *mut f32) {
 /// # Safety
 /// As [`backward_head`].
 #[multiversion(targets("x86_64+avx512f", "x86_64+avx2+fma"))]
-unsafe fn backward_task(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32) {
+unsafe fn backward_task(h: Head, dq: *mut f32, dk: *mut f32, dv: *mut f32, saved: Option<&[f32]>) {
     // SAFETY: the caller's contract.
     unsafe {
         if selected_target!().supports_feature_str("fma") {
-            backward_head::<true>(h, dq, dk, dv)
+            backward_head::<true>(h, dq, dk, dv, saved)
         } else {
-            backward_head::<false>(h, dq, dk, dv)
+            backward_head::<false>(h, dq, dk, dv, saved)
         }
     }
 }
@@ -559,31 +591,39 @@ impl AttentionOps for Flex {
         if !fits(&qkv, None) {
             return packed_by_primitives::<Flex>(qkv);
         }
-        let shape = head_shape(&qkv);
-        let qkv = readable(qkv);
-        let [q, k, v] = [0, 1, 2].map(|part| Heads::packed(&qkv, part));
-        let mut out = HeadsOut::new(shape, 1);
-        let base = SharedPtr(out.values.as_mut_ptr());
-        let out_rs = out.row_stride();
-        (0..shape[0] * shape[1]).into_par_iter().for_each(|i| {
-            // (the forward has no gradient: q stands in)
-            let (b, h, head) = Head::at(i, shape, [&q, &k, &v, &q], out_rs);
-            // SAFETY: the heads cover n x d elements at their strides (the
-            // tensor's layout) and each task writes its own head of `out`.
-            unsafe { forward_task(head, out.head(base, 0, b, h)) }
-        });
-        // SAFETY: every (b, h) head was written above.
-        unsafe { out.finish() }
+        forward(qkv, false).0
+    }
+
+    fn attention_packed_saving(qkv: FloatTensor<Flex>) -> (FloatTensor<Flex>, FloatTensor<Flex>) {
+        let (out, probs) = if fits(&qkv, None) {
+            forward(qkv, true)
+        } else {
+            (packed_by_primitives::<Flex>(qkv), None)
+        };
+        let none = || FloatTensor::<Flex>::from_data(TensorData::new(Vec::<f32>::new(), [0]));
+        (out, probs.unwrap_or_else(none))
     }
 
     fn attention_packed_backward(
         qkv: FloatTensor<Flex>,
+        probs: FloatTensor<Flex>,
         grad: FloatTensor<Flex>,
     ) -> FloatTensor<Flex> {
         if !fits(&qkv, Some(&grad)) {
             return packed_backward_by_primitives::<Flex>(qkv, grad);
         }
         let shape = head_shape(&qkv);
+        let [_, _, n, _] = shape;
+        // Saved probabilities only as the forward wrote them (f32 `[b, h,
+        // n, n]`); anything else (the empty tensor) is recomputed.
+        let probs = Some(probs)
+            .filter(|p| {
+                p.dtype() == DType::F32 && p.shape().as_slice() == [shape[0], shape[1], n, n]
+            })
+            .map(contiguous);
+        let saved = probs
+            .as_ref()
+            .map(|p| p.as_slice::<f32>().expect("contiguous f32"));
         let (qkv, grad) = (readable(qkv), readable(grad));
         let [q, k, v] = [0, 1, 2].map(|part| Heads::packed(&qkv, part));
         let g = Heads::merged(&grad);
@@ -592,6 +632,7 @@ impl AttentionOps for Flex {
         let out_rs = dqkv.row_stride();
         (0..shape[0] * shape[1]).into_par_iter().for_each(|i| {
             let (b, h, head) = Head::at(i, shape, [&q, &k, &v, &g], out_rs);
+            let p = saved.map(|p| &p[i * n * n..(i + 1) * n * n]);
             // SAFETY: as in the forward, for each of the three parts.
             unsafe {
                 backward_task(
@@ -599,6 +640,7 @@ impl AttentionOps for Flex {
                     dqkv.head(base, 0, b, h),
                     dqkv.head(base, 1, b, h),
                     dqkv.head(base, 2, b, h),
+                    p,
                 )
             }
         });
@@ -607,12 +649,51 @@ impl AttentionOps for Flex {
     }
 }
 
+/// The fused forward of a [`fits`] projection, and with `save` each head's
+/// `P` as a `[b, h, n, n]` tensor (head `(b, h)` at `(b h_count + h) n^2`).
+fn forward(qkv: FloatTensor<Flex>, save: bool) -> (FloatTensor<Flex>, Option<FloatTensor<Flex>>) {
+    let shape = head_shape(&qkv);
+    let [b_count, h_count, n, _] = shape;
+    let qkv = readable(qkv);
+    let [q, k, v] = [0, 1, 2].map(|part| Heads::packed(&qkv, part));
+    let mut out = HeadsOut::new(shape, 1);
+    let base = SharedPtr(out.values.as_mut_ptr());
+    let out_rs = out.row_stride();
+    let mut probs = if save {
+        vec![0.0f32; b_count * h_count * n * n]
+    } else {
+        Vec::new()
+    };
+    let task = |i: usize, p: &mut [f32]| {
+        // (the forward has no gradient: q stands in)
+        let (b, h, head) = Head::at(i, shape, [&q, &k, &v, &q], out_rs);
+        // SAFETY: the heads cover n x d elements at their strides (the
+        // tensor's layout) and each task writes its own head of `out`.
+        unsafe { forward_task(head, out.head(base, 0, b, h), p) }
+    };
+    if save {
+        probs
+            .par_chunks_mut(n * n)
+            .enumerate()
+            .for_each(|(i, p)| task(i, p));
+    } else {
+        (0..b_count * h_count)
+            .into_par_iter()
+            .for_each(|i| task(i, &mut vec![0.0f32; n * n]));
+    }
+    // SAFETY: every (b, h) head was written above.
+    let out = unsafe { out.finish() };
+    let probs = save
+        .then(|| FloatTensor::<Flex>::from_data(TensorData::new(probs, [b_count, h_count, n, n])));
+    (out, probs)
+}
+
 #[derive(Debug)]
 struct AttentionBackward;
 
 impl<B: Backend + AttentionOps> Backward<B, 1> for AttentionBackward {
-    /// The checkpoint of `qkv`.
-    type State = NodeId;
+    /// The checkpoint of `qkv`, and the probabilities the forward kept.
+    type State = (NodeId, FloatTensor<B>);
 
     fn backward(
         self,
@@ -620,9 +701,10 @@ impl<B: Backend + AttentionOps> Backward<B, 1> for AttentionBackward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let qkv = checkpointer.retrieve_node_output(ops.state);
+        let (qkv_state, probs) = ops.state;
+        let qkv = checkpointer.retrieve_node_output(qkv_state);
         unary::<B, _>(ops.parents, ops.node, grads, |grad| {
-            B::attention_packed_backward(qkv, grad)
+            B::attention_packed_backward(qkv, probs, grad)
         });
     }
 }
@@ -636,7 +718,8 @@ impl<B: Backend + AttentionOps, C: CheckpointStrategy> AttentionOps for Autodiff
         {
             OpsKind::Tracked(mut prep) => {
                 let state = prep.checkpoint(&qkv);
-                prep.finish(state, B::attention_packed(qkv.primitive().clone()))
+                let (out, probs) = B::attention_packed_saving(qkv.primitive().clone());
+                prep.finish((state, probs), out)
             }
             OpsKind::UnTracked(prep) => prep.finish(B::attention_packed(qkv.into_primitive())),
         }
@@ -720,11 +803,26 @@ mod tests {
             t.reshape(Shape::new([2, 37, 3, 2, 4]))
         };
         let g = random(vec![2, 37, 2, 4], 1.0);
-        let fused = <Flex as AttentionOps>::attention_packed_backward(qkv.clone(), g.clone());
+        let none = FloatTensor::<Flex>::from_data(TensorData::new(Vec::<f32>::new(), [0]));
+        let fused = <Flex as AttentionOps>::attention_packed_backward(qkv.clone(), none, g.clone());
+        // The same with the probabilities the forward keeps.
+        let (_, probs) = <Flex as AttentionOps>::attention_packed_saving(qkv.clone());
+        assert_eq!(
+            probs.shape().as_slice(),
+            [2, 2, 37, 37],
+            "the flex forward keeps P"
+        );
+        let with_saved =
+            <Flex as AttentionOps>::attention_packed_backward(qkv.clone(), probs, g.clone());
         let reference = packed_backward_by_primitives::<Flex>(qkv, g);
         assert_eq!(fused.shape(), reference.shape());
         let to_vec = |t: FloatTensor<Flex>| t.into_data().try_into_vec::<f32>().expect("f32");
         let (a, b) = (to_vec(fused), to_vec(reference));
+        assert_eq!(
+            to_vec(with_saved),
+            a,
+            "saved and recomputed P give different gradients"
+        );
         let diff = a
             .iter()
             .zip(&b)
