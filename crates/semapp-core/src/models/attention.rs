@@ -600,8 +600,7 @@ impl AttentionOps for Flex {
         } else {
             (packed_by_primitives::<Flex>(qkv), None)
         };
-        let none = || FloatTensor::<Flex>::from_data(TensorData::new(Vec::<f32>::new(), [0]));
-        (out, probs.unwrap_or_else(none))
+        (out, probs.unwrap_or_else(no_probs))
     }
 
     fn attention_packed_backward(
@@ -647,6 +646,11 @@ impl AttentionOps for Flex {
         // SAFETY: every part of every head was written above.
         unsafe { dqkv.finish() }
     }
+}
+
+/// The empty tensor that stands for "no probabilities kept".
+fn no_probs() -> FloatTensor<Flex> {
+    FloatTensor::<Flex>::from_data(TensorData::new(Vec::<f32>::new(), [0]))
 }
 
 /// The fused forward of a [`fits`] projection, and with `save` each head's
@@ -803,8 +807,8 @@ mod tests {
             t.reshape(Shape::new([2, 37, 3, 2, 4]))
         };
         let g = random(vec![2, 37, 2, 4], 1.0);
-        let none = FloatTensor::<Flex>::from_data(TensorData::new(Vec::<f32>::new(), [0]));
-        let fused = <Flex as AttentionOps>::attention_packed_backward(qkv.clone(), none, g.clone());
+        let fused =
+            <Flex as AttentionOps>::attention_packed_backward(qkv.clone(), no_probs(), g.clone());
         // The same with the probabilities the forward keeps.
         let (_, probs) = <Flex as AttentionOps>::attention_packed_saving(qkv.clone());
         assert_eq!(

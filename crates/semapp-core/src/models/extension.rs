@@ -146,11 +146,9 @@ pub(crate) fn update_in_place<const N: usize>(
     inputs: [&[f32]; N],
     kernel: impl Fn([&[f32]; N], &mut [f32]) + Sync,
 ) -> bool {
-    let n = t.shape().num_elements();
-    let whole = t.dtype() == DType::F32
-        && t.is_contiguous()
-        && t.layout().start_offset() == 0
-        && t.bytes().len() == n * std::mem::size_of::<f32>();
+    let whole = t
+        .as_slice::<f32>()
+        .is_some_and(|s| std::mem::size_of_val(s) == t.bytes().len());
     if !whole {
         return false;
     }

@@ -105,8 +105,9 @@ impl ResidualOps for Flex {
         let xs = x.as_slice::<f32>().expect("contiguous f32");
         let bs = bias.as_slice::<f32>().expect("contiguous f32");
         let chunk = rows_chunk(bs.len());
-        // `y` is the sublayer's product, which only inference owns (autodiff
-        // needs no copy of it: the backward passes the gradient through).
+        // `y` is the sublayer's product, used only here: autodiff keeps a
+        // product's inputs, not its output, and this op's backward needs
+        // neither, so it is overwritten in training too unless shared.
         if update_in_place(&mut y, chunk, [xs], |[a], run| {
             add_rows_in_place(run, a, bs)
         }) {
