@@ -736,7 +736,11 @@ impl Predictor {
             padded.width(),
             padded.height(),
         );
-        for chunk in windows.chunks(batch.max(1)) {
+        // Equal batches no larger than `batch` (40 windows at batch 32 run
+        // as 20 + 20, not 32 + 8): a small last batch runs its products
+        // at a fraction of the rate the others do.
+        let batches = windows.len().div_ceil(batch.max(1)).max(1);
+        for chunk in windows.chunks(windows.len().div_ceil(batches).max(1)) {
             let crops: Vec<Layers> = chunk
                 .iter()
                 .map(|w| padded.window(w.col, w.row, w.size, w.size))

@@ -110,4 +110,18 @@ fn trained_model_predicts_whole_maps() {
     assert_eq!(grids.len(), 1);
     assert_eq!((grids[0].width(), grids[0].height()), (32, 32));
     assert!((grids[0].sum() - 1.0).abs() < 1e-4);
+    assert_eq!(windows.len(), 25);
+    // Each window is predicted on its own: how the windows are split into
+    // batches (25 windows: 4 batches of 7, 6, 6, 6 at batch 8) does not
+    // change the map.
+    for batch in [1, 25, 100] {
+        let (other, _) = p.predict_map(&test.semantics, &windows, batch).unwrap();
+        let diff = grids[0]
+            .data()
+            .iter()
+            .zip(other[0].data())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(diff < 1e-6, "batch {batch}: max diff {diff}");
+    }
 }
