@@ -3,7 +3,11 @@
 //! own threading) and on one, of 32 per-sample products over the pool (how
 //! flex ran `linear` before it folded batches), and of a deep product split
 //! into two halves of its inner dimension (how flex runs weight gradients
-//! now). Best of 30 runs each; see docs/performance.md.
+//! now). Best of 30 runs each. Then, with the variants taking turns
+//! (medians of 40 turns, which a shared machine's slow minutes move far
+//! less than a best-of): gemm's threads against row blocks of one thread
+//! each, and the weight gradients' operand layouts. See
+//! docs/performance.md.
 //!
 //! ```sh
 //! cargo run --release -p semapp-core --example gemm_shapes
@@ -92,6 +96,23 @@ fn best_gflops(flops: usize, mut f: impl FnMut()) -> f64 {
     flops as f64 / best / 1e9
 }
 
+/// GFLOP/s of each variant, median of 40 turns in which every variant runs
+/// once, so that a slow minute of a shared machine hits all of them alike.
+fn turns<const N: usize>(flops: usize, mut variants: [&mut dyn FnMut(); N]) -> [f64; N] {
+    let mut times = [(); N].map(|_| Vec::with_capacity(40));
+    for _ in 0..40 {
+        for (f, t) in variants.iter_mut().zip(&mut times) {
+            let start = Instant::now();
+            f();
+            t.push(start.elapsed().as_secs_f64());
+        }
+    }
+    times.map(|mut t| {
+        t.sort_by(f64::total_cmp);
+        flops as f64 / t[t.len() / 2] / 1e9
+    })
+}
+
 /// One product `c = a b` of `k` inner steps starting at `k0`.
 ///
 /// # Safety
@@ -174,33 +195,108 @@ fn main() {
             format!("{:>9} {split:9.1}", "")
         } else {
             // 32 products of 65 rows against the shared right operand.
-            let rows = m / 32;
-            let per = best_gflops(flops / m * 32 * rows, || {
-                c.par_chunks_mut(rows * n).enumerate().for_each(|(i, cc)| {
-                    let sub = Shape {
-                        name: "",
-                        m: rows,
-                        n,
-                        k,
-                        lhs_t: false,
-                    };
-                    unsafe {
-                        product(
-                            &sub,
-                            cc.as_mut_ptr(),
-                            &a[i * rows * k..],
-                            &b,
-                            0,
-                            k,
-                            Parallelism::None,
-                        )
-                    }
-                })
-            });
+            let per = best_gflops(flops, || row_blocks(s, &mut c, &a, &b, 32));
             format!("{per:9.1}")
         };
         println!(
             "{:20} {m:5} {n:4} {k:5}  {two:9.1} {one:9.1} {extra}",
+            s.name
+        );
+    }
+    // gemm's own two threads against the rows split into blocks, one
+    // single-threaded product each (rayon balances the blocks); the
+    // variants take turns (medians of 40).
+    println!(
+        "\n{:20} {:>5} {:>4} {:>5}  {:>9} {:>9} {:>9} {:>9}",
+        "forward, turns", "m", "n", "k", "2 threads", "2 blocks", "4 blocks", "16 blocks"
+    );
+    for s in SHAPES.iter().filter(|s| !s.lhs_t) {
+        let (m, n, k) = (s.m, s.n, s.k);
+        let a = vec![0.5f32; m * k];
+        let b = vec![0.25f32; k * n];
+        let mut c = vec![0.0f32; m * n];
+        let (mut c1, mut c2, mut c3) = (c.clone(), c.clone(), c.clone());
+        let flops = 2 * m * n * k;
+        let [two, b2, b4, b16] = turns(
+            flops,
+            [
+                &mut || unsafe {
+                    product(s, c.as_mut_ptr(), &a, &b, 0, k, Parallelism::Rayon(threads))
+                },
+                &mut || row_blocks(s, &mut c1, &a, &b, 2),
+                &mut || row_blocks(s, &mut c2, &a, &b, 4),
+                &mut || row_blocks(s, &mut c3, &a, &b, 16),
+            ],
+        );
+        println!(
+            "{:20} {m:5} {n:4} {k:5}  {two:9.1} {b2:9.1} {b4:9.1} {b16:9.1}",
+            s.name
+        );
+    }
+    // The weight gradients' layouts, one thread (each split-k part runs on
+    // one): `dW [m, n] = x^T dY` with x `[k, m]` and dY `[k, n]` row-major,
+    // k = 1040 (one of two parts). "as now" is flex's call (row-major dW);
+    // the others write dW column-major, or copy x or dY transposed first
+    // (the copy's time included). The variants take turns: medians of 40.
+    println!(
+        "\n{:20} {:>5} {:>4} {:>5}  {:>9} {:>9} {:>9} {:>9}",
+        "dW, 1 thread", "m", "n", "k", "as now", "dW col", "x^T copy", "dY^T copy"
+    );
+    for s in SHAPES.iter().filter(|s| s.lhs_t) {
+        let (m, n, k) = (s.m, s.n, s.k / 2);
+        let flops = 2 * m * n * k;
+        let x = vec![0.5f32; k * m];
+        let dy = vec![0.25f32; k * n];
+        let mut xt = vec![0.0f32; k * m];
+        let mut dyt = vec![0.0f32; k * n];
+        let (mut c, mut c1, mut c2, mut c3) = (
+            vec![0.0f32; m * n],
+            vec![0.0f32; m * n],
+            vec![0.0f32; m * n],
+            vec![0.0f32; m * n],
+        );
+        // SAFETY (all four): every pointer/stride pair stays inside its
+        // vector of m * k, k * n or m * n values.
+        let call = |c: *mut f32,
+                    dst: (isize, isize),
+                    lhs: (&[f32], isize, isize),
+                    rhs: (&[f32], isize, isize)| unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                c,
+                dst.0,
+                dst.1,
+                false,
+                lhs.0.as_ptr(),
+                lhs.1,
+                lhs.2,
+                rhs.0.as_ptr(),
+                rhs.1,
+                rhs.2,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                Parallelism::None,
+            )
+        };
+        let (mi, ni, ki) = (m as isize, n as isize, k as isize);
+        let mut now = || call(c.as_mut_ptr(), (1, ni), (&x, mi, 1), (&dy, 1, ni));
+        let mut col = || call(c1.as_mut_ptr(), (mi, 1), (&x, mi, 1), (&dy, 1, ni));
+        let mut x_t = || {
+            transpose(&x, &mut xt, k, m);
+            call(c2.as_mut_ptr(), (1, ni), (&xt, 1, ki), (&dy, 1, ni))
+        };
+        let mut dy_t = || {
+            transpose(&dy, &mut dyt, k, n);
+            call(c3.as_mut_ptr(), (1, ni), (&x, mi, 1), (&dyt, ki, 1))
+        };
+        let [now, col, x_t, dy_t] = turns(flops, [&mut now, &mut col, &mut x_t, &mut dy_t]);
+        println!(
+            "{:20} {m:5} {n:4} {k:5}  {now:9.1} {col:9.1} {x_t:9.1} {dy_t:9.1}",
             s.name
         );
     }
@@ -231,5 +327,47 @@ fn main() {
             }
         }) * 100.0;
         println!("{name:20} {m:5} {n:4} {k:5}  {:>9} {one:9.1}", "");
+    }
+}
+
+/// `c = a b` as `parts` blocks of rows, one single-threaded product each,
+/// over the pool.
+fn row_blocks(s: &Shape, c: &mut [f32], a: &[f32], b: &[f32], parts: usize) {
+    let (n, k) = (s.n, s.k);
+    let rows = s.m.div_ceil(parts);
+    c.par_chunks_mut(rows * n).enumerate().for_each(|(i, cc)| {
+        let sub = Shape {
+            name: "",
+            m: cc.len() / n,
+            n,
+            k,
+            lhs_t: false,
+        };
+        // SAFETY: block i's rows of `a` and `c`, all of `b`.
+        unsafe {
+            product(
+                &sub,
+                cc.as_mut_ptr(),
+                &a[i * rows * k..],
+                b,
+                0,
+                k,
+                Parallelism::None,
+            )
+        }
+    });
+}
+
+/// `dst [cols, rows] = src [rows, cols]^T`, in 32 x 32 tiles.
+fn transpose(src: &[f32], dst: &mut [f32], rows: usize, cols: usize) {
+    const T: usize = 32;
+    for r0 in (0..rows).step_by(T) {
+        for c0 in (0..cols).step_by(T) {
+            for r in r0..(r0 + T).min(rows) {
+                for c in c0..(c0 + T).min(cols) {
+                    dst[c * rows + r] = src[r * cols + c];
+                }
+            }
+        }
     }
 }
