@@ -70,6 +70,15 @@ def fmt_time(r):
     return s
 
 
+def fmt_rate(torch_row, rust_row):
+    """Both sides' rate over the products' FLOP count that semapp's side
+    reports for the ViT rows (the same model, so the same count)."""
+    gflop = (rust_row or {}).get("gflop")
+    if not gflop or not torch_row:
+        return ""
+    return f"{gflop / torch_row['median']:.0f} / {gflop / rust_row['median']:.0f}"
+
+
 def main():
     work, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
     rust, rmeta = load_rows(work, "semapp")
@@ -96,8 +105,8 @@ def main():
         f"OMP_WAIT_POLICY={meta.get('omp_wait_policy', '?')}",
         f"load average before/after: {meta.get('load_before', '?')} / {meta.get('load_after', '?')}",
         "",
-        "| row | PyTorch | semapp | semapp / PyTorch |",
-        "| --- | ---: | ---: | ---: |",
+        "| row | PyTorch | semapp | semapp / PyTorch | GFLOP/s, PyTorch / semapp |",
+        "| --- | ---: | ---: | ---: | ---: |",
     ]
     for e in table:
         r = e["ratio"]
@@ -106,9 +115,16 @@ def main():
         if len(e["round_ratios"]) > 1:
             lo, hi = min(e["round_ratios"]), max(e["round_ratios"])
             ratio += f" ({fmt(lo)}-{fmt(hi)}, {len(e['round_ratios'])} rounds)"
-        lines.append(f"| {e['label']} | {fmt_time(e['pytorch'])} | {fmt_time(e['semapp'])} | {ratio} |")
+        lines.append(
+            f"| {e['label']} | {fmt_time(e['pytorch'])} | {fmt_time(e['semapp'])} | {ratio} "
+            f"| {fmt_rate(e['pytorch'], e['semapp'])} |"
+        )
     lines.append("")
     lines.append("Ratio < 1: semapp is faster. Medians after warm-up; every run's time is in latest.json.")
+    lines.append(
+        "GFLOP/s: the ViT's matrix and attention products (2 per multiply-add; a training step counts "
+        "forward, input and weight gradients) over each side's median time."
+    )
     if meta.get("rounds", 1) > 1:
         lines.append(
             f"{meta['rounds']} rounds, each running every row on both sides in turn: times are the "

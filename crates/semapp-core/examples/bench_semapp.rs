@@ -19,7 +19,9 @@
 //! of 13 x 64 x 64 on flex + autodiff; inference of a batch of 32 on plain
 //! flex (no autodiff); whole-map `predict_map` of the 100 x 200 map with
 //! semapp2 tiny; the exact Manhattan spatial EMD of the grid pair; the
-//! ground truth (parse + `build_priors`) of the annotations file.
+//! ground truth (parse + `build_priors`) of the annotations file. The ViT
+//! rows also carry `gflop`, their products' floating-point operations
+//! (`vit_gflop`), from which `bench/report.py` gives both sides' rates.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -34,6 +36,7 @@ use semapp_core::crops::sliding_windows;
 use semapp_core::dataset::{read_npy, write_npy, Target};
 use semapp_core::grid::{Grid, Layers};
 use semapp_core::metrics::{spatial_emd, GroundDistance};
+use semapp_core::models::vit::{VitConfig, VitPreset};
 use semapp_core::models::{ModelKind, ModelSpec, Network};
 use semapp_core::priors::{build_priors, GridSpec, PriorOptions};
 use semapp_core::tracks::{read_sdd_annotations, SddOptions};
@@ -126,6 +129,43 @@ fn spec(kind: ModelKind, preset: &str) -> ModelSpec {
     .expect("spec")
 }
 
+/// GFLOP (2 per multiply-add) of semapp2's matrix products and attention
+/// products for `crops` crops, to read a row's time as a rate: the patch
+/// embedding, each block's qkv, projection and MLP products and its
+/// `Q K^T` and `P V` over all heads, the decoder's embedding and
+/// prediction head (elementwise work, a few percent, is left out). A
+/// training step counts each product three times (forward, input gradient,
+/// weight gradient) except the patch embedding's input gradient, which the
+/// input does not need. `None` for the CNN.
+fn vit_gflop(kind: ModelKind, preset: &str, crops: usize, training: bool) -> Option<f64> {
+    if kind != ModelKind::Semapp2 {
+        return None;
+    }
+    let cfg = VitConfig::preset(VitPreset::parse(preset)?, CHANNELS, 1, CROP, PATCH);
+    let (np, p) = (cfg.num_patches(), cfg.patch);
+    let tokens = np + 1;
+    let rows = (crops * tokens) as f64;
+    let block = |d: usize, depth: usize| {
+        let hidden = (d as f64 * cfg.mlp_ratio).round();
+        let d = d as f64;
+        let products = 2.0 * rows * (d * 3.0 * d + d * d + 2.0 * d * hidden);
+        let attention = 4.0 * (crops * tokens * tokens) as f64 * d;
+        depth as f64 * (products + attention)
+    };
+    let patch_embed = 2.0 * (crops * np * cfg.in_channels * p * p * cfg.embed_dim) as f64;
+    let forward = patch_embed
+        + block(cfg.embed_dim, cfg.depth)
+        + 2.0 * rows * (cfg.embed_dim * cfg.decoder_dim) as f64
+        + block(cfg.decoder_dim, cfg.decoder_depth)
+        + 2.0 * rows * (cfg.decoder_dim * p * p * cfg.out_channels) as f64;
+    let total = if training {
+        3.0 * forward - patch_embed
+    } else {
+        forward
+    };
+    Some(total / 1e9)
+}
+
 fn train_row(kind: ModelKind, preset: &str, warmup: usize, runs: usize) -> Value {
     let device = Device::flex().autodiff();
     device.seed(1);
@@ -155,7 +195,10 @@ fn train_row(kind: ModelKind, preset: &str, warmup: usize, runs: usize) -> Value
         "s",
         median,
         times,
-        json!({ "params": net.expect("net").num_params() }),
+        json!({
+            "params": net.expect("net").num_params(),
+            "gflop": vit_gflop(kind, preset, BATCH, true),
+        }),
     )
 }
 
@@ -178,7 +221,10 @@ fn infer_row(kind: ModelKind, preset: &str, warmup: usize, runs: usize) -> Value
         "s",
         median,
         times,
-        json!({ "crops_per_s": BATCH as f64 / median }),
+        json!({
+            "crops_per_s": BATCH as f64 / median,
+            "gflop": vit_gflop(kind, preset, BATCH, false),
+        }),
     )
 }
 
@@ -306,7 +352,11 @@ fn predict_row(map: &Layers, warmup: usize, runs: usize) -> (Value, Grid) {
             "s",
             median,
             times,
-            json!({ "windows": windows.len(), "map": [MAP_H, MAP_W] }),
+            json!({
+                "windows": windows.len(),
+                "map": [MAP_H, MAP_W],
+                "gflop": vit_gflop(ModelKind::Semapp2, "tiny", windows.len(), false),
+            }),
         ),
         out.expect("prediction"),
     )
