@@ -111,8 +111,11 @@ def predict_map(model, sem, size=CROP, stride=CROP // 4, batch=BATCH):
     acc = np.zeros((h, w), np.float64)
     cnt = np.zeros((h, w), np.uint32)
     with torch.inference_mode():
-        for i in range(0, len(windows), batch):
-            chunk = windows[i:i + batch]
+        # As few batches as `batch` allows, all but the last of one size, as
+        # semapp's predict_map does (40 windows at batch 32: 20 + 20).
+        step = -(-len(windows) // -(-len(windows) // batch))
+        for i in range(0, len(windows), step):
+            chunk = windows[i:i + step]
             x = torch.from_numpy(np.stack([sem[:, r:r + size, k:k + size] for r, k in chunk]))
             out = model(x).numpy()
             for (r, k), p in zip(chunk, out):

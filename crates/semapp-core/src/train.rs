@@ -736,9 +736,9 @@ impl Predictor {
             padded.width(),
             padded.height(),
         );
-        // Equal batches no larger than `batch` (40 windows at batch 32 run
-        // as 20 + 20, not 32 + 8): a small last batch runs its products
-        // at a fraction of the rate the others do.
+        // As few batches as `batch` allows, all but the last of one size
+        // (40 windows at batch 32 run as 20 + 20, not 32 + 8): a small last
+        // batch runs its products at a fraction of the others' rate.
         let batches = windows.len().div_ceil(batch.max(1)).max(1);
         for chunk in windows.chunks(windows.len().div_ceil(batches).max(1)) {
             let crops: Vec<Layers> = chunk

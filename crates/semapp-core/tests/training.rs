@@ -112,7 +112,7 @@ fn trained_model_predicts_whole_maps() {
     assert!((grids[0].sum() - 1.0).abs() < 1e-4);
     assert_eq!(windows.len(), 25);
     // Each window is predicted on its own: how the windows are split into
-    // batches (25 windows: 4 batches of 7, 6, 6, 6 at batch 8) does not
+    // batches (25 windows: batches of 7, 7, 7, 4 at batch 8) does not
     // change the map.
     for batch in [1, 25, 100] {
         let (other, _) = p.predict_map(&test.semantics, &windows, batch).unwrap();
