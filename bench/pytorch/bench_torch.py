@@ -29,6 +29,7 @@ Rows:
 
 import argparse
 import json
+import math
 import os
 import pathlib
 import platform
@@ -113,7 +114,7 @@ def predict_map(model, sem, size=CROP, stride=CROP // 4, batch=BATCH):
     with torch.inference_mode():
         # As few batches as `batch` allows, all but the last of one size, as
         # semapp's predict_map does (40 windows at batch 32: 20 + 20).
-        step = -(-len(windows) // -(-len(windows) // batch))
+        step = math.ceil(len(windows) / math.ceil(len(windows) / batch))
         for i in range(0, len(windows), step):
             chunk = windows[i:i + step]
             x = torch.from_numpy(np.stack([sem[:, r:r + size, k:k + size] for r, k in chunk]))

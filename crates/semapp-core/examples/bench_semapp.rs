@@ -36,8 +36,7 @@ use semapp_core::crops::sliding_windows;
 use semapp_core::dataset::{read_npy, write_npy, Target};
 use semapp_core::grid::{Grid, Layers};
 use semapp_core::metrics::{spatial_emd, GroundDistance};
-use semapp_core::models::vit::{VitConfig, VitPreset};
-use semapp_core::models::{ModelKind, ModelSpec, Network};
+use semapp_core::models::{Arch, ModelKind, ModelSpec, Network};
 use semapp_core::priors::{build_priors, GridSpec, PriorOptions};
 use semapp_core::tracks::{read_sdd_annotations, SddOptions};
 use semapp_core::train::{loss, optimizer, Predictor, Recipe};
@@ -137,11 +136,10 @@ fn spec(kind: ModelKind, preset: &str) -> ModelSpec {
 /// training step counts each product three times (forward, input gradient,
 /// weight gradient) except the patch embedding's input gradient, which the
 /// input does not need. `None` for the CNN.
-fn vit_gflop(kind: ModelKind, preset: &str, crops: usize, training: bool) -> Option<f64> {
-    if kind != ModelKind::Semapp2 {
+fn vit_gflop(spec: &ModelSpec, crops: usize, training: bool) -> Option<f64> {
+    let Arch::Vit(cfg) = &spec.arch else {
         return None;
-    }
-    let cfg = VitConfig::preset(VitPreset::parse(preset)?, CHANNELS, 1, CROP, PATCH);
+    };
     let (np, p) = (cfg.num_patches(), cfg.patch);
     let tokens = np + 1;
     let rows = (crops * tokens) as f64;
@@ -197,7 +195,7 @@ fn train_row(kind: ModelKind, preset: &str, warmup: usize, runs: usize) -> Value
         times,
         json!({
             "params": net.expect("net").num_params(),
-            "gflop": vit_gflop(kind, preset, BATCH, true),
+            "gflop": vit_gflop(&spec, BATCH, true),
         }),
     )
 }
@@ -205,7 +203,8 @@ fn train_row(kind: ModelKind, preset: &str, warmup: usize, runs: usize) -> Value
 fn infer_row(kind: ModelKind, preset: &str, warmup: usize, runs: usize) -> Value {
     let device = Device::flex();
     device.seed(2);
-    let net = spec(kind, preset).init(&device).expect("init").valid();
+    let spec = spec(kind, preset);
+    let net = spec.init(&device).expect("init").valid();
     let x = Tensor::<4>::random(
         [BATCH, CHANNELS, CROP, CROP],
         Distribution::Uniform(0.0, 1.0),
@@ -223,7 +222,7 @@ fn infer_row(kind: ModelKind, preset: &str, warmup: usize, runs: usize) -> Value
         times,
         json!({
             "crops_per_s": BATCH as f64 / median,
-            "gflop": vit_gflop(kind, preset, BATCH, false),
+            "gflop": vit_gflop(&spec, BATCH, false),
         }),
     )
 }
@@ -337,8 +336,9 @@ fn predict_row(map: &Layers, warmup: usize, runs: usize) -> (Value, Grid) {
     device.seed(3);
     let spec = spec(ModelKind::Semapp2, "tiny");
     let net = spec.init(&device).expect("init").valid();
-    let predictor = Predictor::new(spec, net, CROP, device);
     let windows = sliding_windows(MAP_W, MAP_H, CROP, CROP / 4).expect("windows");
+    let gflop = vit_gflop(&spec, windows.len(), false);
+    let predictor = Predictor::new(spec, net, CROP, device);
     let mut out = None;
     let (median, times) = time_runs(warmup, runs, || {
         let (grids, _) = predictor
@@ -355,7 +355,7 @@ fn predict_row(map: &Layers, warmup: usize, runs: usize) -> (Value, Grid) {
             json!({
                 "windows": windows.len(),
                 "map": [MAP_H, MAP_W],
-                "gflop": vit_gflop(ModelKind::Semapp2, "tiny", windows.len(), false),
+                "gflop": gflop,
             }),
         ),
         out.expect("prediction"),
