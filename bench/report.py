@@ -79,6 +79,17 @@ def fmt_rate(torch_row, rust_row):
     return f"{gflop / torch_row['median']:.0f} / {gflop / rust_row['median']:.0f}"
 
 
+def peak_line(meta):
+    """The machine's multiply-add peak before and after the rounds (fma_peak)."""
+    def fmt(p):
+        if not p or not p.get("isa"):
+            return "?"
+        return (f"{p['all_threads']['median']:.0f} on {p['threads']} threads, "
+                f"{p['one_thread']['median']:.0f} on 1 ({p['isa']})")
+    return (f"FMA peak, GFLOP/s (register-only loops, median of 7) before/after: "
+            f"{fmt(meta.get('fma_peak_before'))} / {fmt(meta.get('fma_peak_after'))}")
+
+
 def main():
     work, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
     rust, rmeta = load_rows(work, "semapp")
@@ -104,6 +115,7 @@ def main():
         f"semapp: {rmeta.get('backend', '?')}; PyTorch: {tmeta.get('backend', '?')}; "
         f"OMP_WAIT_POLICY={meta.get('omp_wait_policy', '?')}",
         f"load average before/after: {meta.get('load_before', '?')} / {meta.get('load_after', '?')}",
+        peak_line(meta),
         "",
         "| row | PyTorch | semapp | semapp / PyTorch | GFLOP/s, PyTorch / semapp |",
         "| --- | ---: | ---: | ---: | ---: |",

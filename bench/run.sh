@@ -52,8 +52,11 @@ if ! "$PY" -c "import torch, numpy, ot, pandas" 2>/dev/null; then
 fi
 
 echo "== building the release benchmark"
-cargo build --release -q -p semapp-core --example bench_semapp
+cargo build --release -q -p semapp-core --example bench_semapp --example fma_peak
 BIN=target/release/examples/bench_semapp
+# The machine's multiply-add peak now (register-only FMA loops), before and
+# after the rounds: the ceiling the GFLOP/s columns read against.
+peak() { target/release/examples/fma_peak --threads "$THREADS" || echo null; }
 
 WORK="$(mktemp -d -t semapp-bench.XXXXXX)"
 trap 'rm -rf "$WORK"' EXIT
@@ -71,6 +74,7 @@ cat >"$WORK/meta.json" <<EOF
  "cpu": "$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //')",
  "cores": $(nproc), "flags": "$flags", "omp_wait_policy": "$OMP_WAIT_POLICY",
  "load_before": "$(load)", "rounds": $ROUNDS,
+ "fma_peak_before": $(peak),
  "command": "bench/run.sh $QUICK --rows $ROWS --rounds $ROUNDS"}
 EOF
 
@@ -82,9 +86,10 @@ for round in $(seq "$ROUNDS"); do
     done
 done
 
-"$PY" - "$WORK/meta.json" "$(load)" <<'EOF'
+"$PY" - "$WORK/meta.json" "$(load)" "$(peak)" <<'EOF'
 import json, sys
 m = json.load(open(sys.argv[1])); m["load_after"] = sys.argv[2]
+m["fma_peak_after"] = json.loads(sys.argv[3])
 json.dump(m, open(sys.argv[1], "w"))
 EOF
 

@@ -156,8 +156,41 @@ unsafe fn product(
     }
 }
 
+/// semapp2 small's forward products (encoder 384 wide, decoder 512), for
+/// `gemm_shapes small`: the one row where PyTorch is ahead on AVX2.
+const SMALL: [Shape; 9] = [
+    fwd("qkv, forward", 1152, 384),
+    fwd("proj, forward", 384, 384),
+    fwd("fc1, forward", 1536, 384),
+    fwd("fc2, forward", 384, 1536),
+    fwd("dec qkv, forward", 1536, 512),
+    fwd("dec proj, forward", 512, 512),
+    fwd("dec fc1, forward", 2048, 512),
+    fwd("dec fc2, forward", 512, 2048),
+    fwd("dec pred, forward", 192, 512),
+];
+
+/// A forward product of the batch's 2080 token rows.
+const fn fwd(name: &'static str, n: usize, k: usize) -> Shape {
+    Shape {
+        name,
+        m: 2080,
+        n,
+        k,
+        lhs_t: false,
+    }
+}
+
 fn main() {
     let threads = 2;
+    let shapes: &[Shape] = match std::env::args().nth(1).as_deref() {
+        None | Some("tiny") => &SHAPES,
+        Some("small") => &SMALL,
+        Some(other) => {
+            eprintln!("usage: gemm_shapes [tiny|small] (got {other:?})");
+            std::process::exit(2);
+        }
+    };
     // As the CLI does: this thread is one of the pool's.
     assert!(
         semapp_core::runtime::join_thread_pool(Some(threads)),
@@ -167,7 +200,7 @@ fn main() {
         "{:20} {:>5} {:>4} {:>5}  {:>9} {:>9} {:>9} {:>9}",
         "shape", "m", "n", "k", "2 threads", "1 thread", "per-batch", "split-k"
     );
-    for s in &SHAPES {
+    for s in shapes {
         let (m, n, k) = (s.m, s.n, s.k);
         let flops = 2 * m * n * k;
         let a = vec![0.5f32; m * k];
@@ -210,7 +243,7 @@ fn main() {
         "\n{:20} {:>5} {:>4} {:>5}  {:>9} {:>9} {:>9} {:>9}",
         "forward, turns", "m", "n", "k", "2 threads", "2 blocks", "4 blocks", "16 blocks"
     );
-    for s in SHAPES.iter().filter(|s| !s.lhs_t) {
+    for s in shapes.iter().filter(|s| !s.lhs_t) {
         let (m, n, k) = (s.m, s.n, s.k);
         let a = vec![0.5f32; m * k];
         let b = vec![0.25f32; k * n];
@@ -242,7 +275,7 @@ fn main() {
         "\n{:20} {:>5} {:>4} {:>5}  {:>9} {:>9} {:>9} {:>9}",
         "dW, 1 thread", "m", "n", "k", "as now", "dW col", "x^T copy", "dY^T copy"
     );
-    for s in SHAPES.iter().filter(|s| s.lhs_t) {
+    for s in shapes.iter().filter(|s| s.lhs_t) {
         let (m, n, k) = (s.m, s.n, s.k / 2);
         let flops = 2 * m * n * k;
         let x = vec![0.5f32; k * m];
