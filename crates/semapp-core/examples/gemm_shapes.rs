@@ -6,11 +6,12 @@
 //! now). Best of 30 runs each. Then, with the variants taking turns
 //! (medians of 40 turns, which a shared machine's slow minutes move far
 //! less than a best-of): gemm's threads against row blocks of one thread
-//! each, and the weight gradients' operand layouts. See
-//! docs/performance.md.
+//! each, the weight gradients' operand layouts, and gemm's blocking of the
+//! inner dimension against calls of fewer inner steps. `small` instead
+//! times semapp2 small's forward products. See docs/performance.md.
 //!
 //! ```sh
-//! cargo run --release -p semapp-core --example gemm_shapes
+//! cargo run --release -p semapp-core --example gemm_shapes [-- small]
 //! ```
 
 use std::time::Instant;
@@ -126,6 +127,25 @@ unsafe fn product(
     k: usize,
     par: Parallelism,
 ) {
+    // SAFETY: the caller's contract.
+    unsafe { product_into(s, c, a, b, k0, k, false, par) }
+}
+
+/// [`product`], added to `c` when `acc`.
+///
+/// # Safety
+/// As [`product`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn product_into(
+    s: &Shape,
+    c: *mut f32,
+    a: &[f32],
+    b: &[f32],
+    k0: usize,
+    k: usize,
+    acc: bool,
+    par: Parallelism,
+) {
     let (a_cs, a_rs) = if s.lhs_t {
         (s.m as isize, 1)
     } else {
@@ -139,14 +159,14 @@ unsafe fn product(
             c,
             1,
             s.n as isize,
-            false,
+            acc,
             a.as_ptr().offset(k0 as isize * a_cs),
             a_cs,
             a_rs,
             b.as_ptr().add(k0 * s.n),
             1,
             s.n as isize,
-            0.0,
+            if acc { 1.0 } else { 0.0 },
             1.0,
             false,
             false,
@@ -239,9 +259,9 @@ fn main() {
     // gemm's own two threads against the rows split into blocks, one
     // single-threaded product each (rayon balances the blocks); the
     // variants take turns (medians of 40).
-    println!(
-        "\n{:20} {:>5} {:>4} {:>5}  {:>9} {:>9} {:>9} {:>9}",
-        "forward, turns", "m", "n", "k", "2 threads", "2 blocks", "4 blocks", "16 blocks"
+    header(
+        "forward, turns",
+        ["2 threads", "2 blocks", "4 blocks", "16 blocks"],
     );
     for s in shapes.iter().filter(|s| !s.lhs_t) {
         let (m, n, k) = (s.m, s.n, s.k);
@@ -271,9 +291,9 @@ fn main() {
     // k = 1040 (one of two parts). "as now" is flex's call (row-major dW);
     // the others write dW column-major, or copy x or dY transposed first
     // (the copy's time included). The variants take turns: medians of 40.
-    println!(
-        "\n{:20} {:>5} {:>4} {:>5}  {:>9} {:>9} {:>9} {:>9}",
-        "dW, 1 thread", "m", "n", "k", "as now", "dW col", "x^T copy", "dY^T copy"
+    header(
+        "dW, 1 thread",
+        ["as now", "dW col", "x^T copy", "dY^T copy"],
     );
     for s in shapes.iter().filter(|s| s.lhs_t) {
         let (m, n, k) = (s.m, s.n, s.k / 2);
@@ -333,6 +353,49 @@ fn main() {
             s.name
         );
     }
+    // gemm's own blocking of the inner dimension (kc = k up to 512 on this
+    // machine) against calls of 256, 192 or 128 inner steps each, added
+    // into the output: does a smaller kc than gemm picks pay? One thread,
+    // the variants take turns (medians of 40).
+    header("k pieces, 1 thread", ["one call", "256", "192", "128"]);
+    for s in shapes.iter().filter(|s| !s.lhs_t) {
+        let (m, n, k) = (s.m, s.n, s.k);
+        let a = vec![0.5f32; m * k];
+        let b = vec![0.25f32; k * n];
+        let mut out = [(); 4].map(|_| vec![0.0f32; m * n]);
+        let [c0, c1, c2, c3] = &mut out;
+        let pieces = |c: &mut [f32], piece: usize| {
+            for k0 in (0..k).step_by(piece) {
+                // SAFETY: k0 + piece.min(k - k0) <= k inner steps of the
+                // shape's operands; c holds m * n values.
+                unsafe {
+                    product_into(
+                        s,
+                        c.as_mut_ptr(),
+                        &a,
+                        &b,
+                        k0,
+                        piece.min(k - k0),
+                        k0 > 0,
+                        Parallelism::None,
+                    )
+                }
+            }
+        };
+        let [one, p256, p192, p128] = turns(
+            2 * m * n * k,
+            [
+                &mut || pieces(c0, k),
+                &mut || pieces(c1, 256),
+                &mut || pieces(c2, 192),
+                &mut || pieces(c3, 128),
+            ],
+        );
+        println!(
+            "{:20} {m:5} {n:4} {k:5}  {one:9.1} {p256:9.1} {p192:9.1} {p128:9.1}",
+            s.name
+        );
+    }
     // One attention head's products (65 tokens, head width 64 or 32), one
     // thread each as the fused attention kernel runs them.
     for (name, m, n, k) in [
@@ -361,6 +424,15 @@ fn main() {
         }) * 100.0;
         println!("{name:20} {m:5} {n:4} {k:5}  {:>9} {one:9.1}", "");
     }
+}
+
+/// A table's header line: its title, the shape columns and four variants.
+fn header(title: &str, variants: [&str; 4]) {
+    let [a, b, c, d] = variants;
+    println!(
+        "\n{title:20} {:>5} {:>4} {:>5}  {a:>9} {b:>9} {c:>9} {d:>9}",
+        "m", "n", "k"
+    );
 }
 
 /// `c = a b` as `parts` blocks of rows, one single-threaded product each,
