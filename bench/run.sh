@@ -22,7 +22,8 @@ cd "$(dirname "$0")/.."
 
 QUICK=""
 ROUNDS=1
-ROWS="train_semapp2_tiny,infer_semapp2_tiny,predict_map_semapp2_tiny,spatial_emd,ground_truth,train_semapp2_small,infer_semapp2_small,train_semapp_cnn31,infer_semapp_cnn31"
+ALL_ROWS="train_semapp2_tiny,infer_semapp2_tiny,predict_map_semapp2_tiny,spatial_emd,ground_truth,train_semapp2_small,infer_semapp2_small,train_semapp_cnn31,infer_semapp_cnn31"
+ROWS="$ALL_ROWS"
 while [ $# -gt 0 ]; do
     case "$1" in
         --quick) QUICK="--quick" ;;
@@ -31,6 +32,12 @@ while [ $# -gt 0 ]; do
         *) echo "usage: bench/run.sh [--quick] [--rows a,b] [--rounds N]" >&2; exit 2 ;;
     esac
     shift
+done
+for row in ${ROWS//,/ }; do
+    if [[ ",$ALL_ROWS," != *",$row,"* ]]; then
+        echo "bench/run.sh: unknown row '$row' (rows: $ALL_ROWS)" >&2
+        exit 2
+    fi
 done
 if ! [[ "$ROUNDS" =~ ^[1-9][0-9]*$ ]]; then
     echo "bench/run.sh: --rounds needs a positive integer, got '$ROUNDS'" >&2

@@ -249,6 +249,12 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    known = [f"{s}_{k}_{p}" for s in ("train", "infer") for k, p in
+             (("semapp2", "tiny"), ("semapp2", "small"), ("semapp", "cnn31"))]
+    known += ["predict_map_semapp2_tiny", "spatial_emd", "ground_truth"]
+    unknown = [r for r in (args.rows or "").split(",") if r and r not in known]
+    if unknown:
+        ap.error(f"unknown rows {unknown} (rows: {', '.join(known)})")
     want = (lambda r: True) if not args.rows else (lambda r: r in args.rows.split(","))
 
     def reps(fast, slow=False):

@@ -60,6 +60,33 @@ struct Args {
     threads: usize,
 }
 
+/// Every row, in the order they run.
+const ROW_IDS: [&str; 9] = [
+    "train_semapp2_tiny",
+    "train_semapp2_small",
+    "train_semapp_cnn31",
+    "infer_semapp2_tiny",
+    "infer_semapp2_small",
+    "infer_semapp_cnn31",
+    "predict_map_semapp2_tiny",
+    "spatial_emd",
+    "ground_truth",
+];
+
+fn usage() -> String {
+    format!(
+        "usage: bench_semapp [--work DIR] [--prepare] [--rows ID,ID...] [--quick] [--threads N]
+
+  --work DIR      inputs written by --prepare, read by the rows (default: $TMPDIR/semapp-bench)
+  --prepare       write the shared inputs and parity exports into DIR, then stop
+  --rows IDS      only these rows (default: all): {}
+  --quick         1 warm-up and 2 timed runs per row
+  --threads N     threads, N >= 1 (default 2)",
+        ROW_IDS.join(", ")
+    )
+}
+
+/// The arguments, or the usage on stderr and exit status 2 (0 for `--help`).
 fn parse_args() -> Args {
     let mut a = Args {
         work: std::env::temp_dir().join("semapp-bench"),
@@ -68,23 +95,37 @@ fn parse_args() -> Args {
         prepare: false,
         threads: 2,
     };
+    let fail = |why: String| -> ! {
+        eprintln!("bench_semapp: {why}\n{}", usage());
+        std::process::exit(2)
+    };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
+        let mut value = || {
+            it.next()
+                .unwrap_or_else(|| fail(format!("{arg} needs a value")))
+        };
         match arg.as_str() {
-            "--work" => a.work = it.next().expect("--work DIR").into(),
-            "--rows" => {
-                a.rows = Some(
-                    it.next()
-                        .expect("--rows a,b")
-                        .split(',')
-                        .map(str::to_owned)
-                        .collect(),
-                )
-            }
+            "--work" => a.work = value().into(),
+            "--rows" => a.rows = Some(value().split(',').map(str::to_owned).collect()),
             "--quick" => a.quick = true,
             "--prepare" => a.prepare = true,
-            "--threads" => a.threads = it.next().and_then(|s| s.parse().ok()).expect("N"),
-            other => panic!("unknown argument {other}"),
+            "--threads" => {
+                let v = value();
+                a.threads = v.parse().ok().filter(|&n| n > 0).unwrap_or_else(|| {
+                    fail(format!("--threads needs a positive integer, got {v:?}"))
+                })
+            }
+            "-h" | "--help" => {
+                println!("{}", usage());
+                std::process::exit(0)
+            }
+            other => fail(format!("unknown argument {other:?}")),
+        }
+    }
+    for id in a.rows.iter().flatten() {
+        if !ROW_IDS.contains(&id.as_str()) {
+            fail(format!("unknown row {id:?} (rows: {})", ROW_IDS.join(", ")));
         }
     }
     a
