@@ -112,13 +112,18 @@ fn rate(run: Loop, lanes: usize, iters: u64, threads: usize) -> (f64, f64) {
 }
 
 fn main() {
+    const USAGE: &str = "usage: fma_peak [--threads N]   (N >= 1, default 2)";
     let mut threads = 2;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
+        if a == "-h" || a == "--help" {
+            println!("{USAGE}");
+            return;
+        }
         match (a.as_str(), args.next().and_then(|v| v.parse().ok())) {
             ("--threads", Some(n)) if n > 0 => threads = n,
             _ => {
-                eprintln!("usage: fma_peak [--threads N]   (N >= 1, default 2)");
+                eprintln!("fma_peak: bad argument {a:?}\n{USAGE}");
                 std::process::exit(2);
             }
         }
