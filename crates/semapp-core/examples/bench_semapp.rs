@@ -68,9 +68,9 @@ const ROW_IDS: [&str; 9] = [
     "infer_semapp2_tiny",
     "infer_semapp2_small",
     "infer_semapp_cnn31",
+    "ground_truth",
     "predict_map_semapp2_tiny",
     "spatial_emd",
-    "ground_truth",
 ];
 
 fn usage() -> String {

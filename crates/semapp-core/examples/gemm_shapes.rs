@@ -28,28 +28,21 @@ struct Shape {
     lhs_t: bool,
 }
 
+/// A forward product of the batch's 2080 token rows.
+const fn fwd(name: &'static str, n: usize, k: usize) -> Shape {
+    Shape {
+        name,
+        m: 2080,
+        n,
+        k,
+        lhs_t: false,
+    }
+}
+
 const SHAPES: [Shape; 8] = [
-    Shape {
-        name: "qkv part, forward",
-        m: 2080,
-        n: 192,
-        k: 192,
-        lhs_t: false,
-    },
-    Shape {
-        name: "fc1, forward",
-        m: 2080,
-        n: 768,
-        k: 192,
-        lhs_t: false,
-    },
-    Shape {
-        name: "fc2, forward",
-        m: 2080,
-        n: 192,
-        k: 768,
-        lhs_t: false,
-    },
+    fwd("qkv part, forward", 192, 192),
+    fwd("fc1, forward", 768, 192),
+    fwd("fc2, forward", 192, 768),
     Shape {
         name: "patch embedding",
         m: 2048,
@@ -189,17 +182,6 @@ const SMALL: [Shape; 9] = [
     fwd("dec fc2, forward", 512, 2048),
     fwd("dec pred, forward", 192, 512),
 ];
-
-/// A forward product of the batch's 2080 token rows.
-const fn fwd(name: &'static str, n: usize, k: usize) -> Shape {
-    Shape {
-        name,
-        m: 2080,
-        n,
-        k,
-        lhs_t: false,
-    }
-}
 
 fn main() {
     let threads = 2;
