@@ -4,10 +4,12 @@
 //! scalar `erff` on one thread: 12.8 ms for the 1.6M activations of one
 //! semapp2-tiny MLP, against 0.6 ms in PyTorch, and it is the largest single
 //! cost after the matrix products (docs/performance.md). On flex this module
-//! evaluates `0.5 x (1 + erf(x / sqrt 2))` with the Abramowitz-Stegun 7.1.26
-//! rational approximation of erf (absolute error below 1.5e-7, the same
-//! formula as PyTorch's vectorised CPU kernel) in loops the compiler
-//! vectorises, split over the rayon pool, forward and backward. The op adds
+//! evaluates `0.5 x (1 + erf(x / sqrt 2))` in loops the compiler vectorises,
+//! split over the rayon pool, forward and backward: the forward with a
+//! rational fit of erf without exp ([`erf_of_scaled`]), the backward with
+//! the Abramowitz-Stegun 7.1.26 approximation (the formula of PyTorch's
+//! vectorised CPU kernel), whose exp is the Gaussian the derivative needs;
+//! both within 5.3e-7 of erf in f32. The op adds
 //! a bias row first (`gelu(x W + b)` of the MLP's first layer, whose
 //! product then runs without its bias): one pass over the activation
 //! instead of a bias pass and a GELU pass; the backward sums the bias
@@ -138,10 +140,37 @@ fn erf_and_gauss<const FMA: bool>(x: f32) -> (f32, f32) {
     (m(-poly, g, 1.0).copysign(z), g)
 }
 
+/// `erf(a)` = 1 in f32 from here on (erfc(3.92) = 1.3e-8, under half an
+/// ulp of 1).
+const ERF_ONE_FROM: f32 = 3.92;
+
+/// `erf(x / sqrt 2)` as `a P(a^2) / Q(a^2)` (`a` = |x / sqrt 2| up to
+/// [`ERF_ONE_FROM`], exactly +-1 beyond), a rational fit of ours
+/// (`bench/reference/erf_fit.py`: max abs error 4.3e-8 in f64, 4.0e-7
+/// evaluated in f32, against 5.3e-7 for 7.1.26 in f32). No exp: ten
+/// multiply-adds, three products and one division, a dependency chain
+/// about half as long as [`erf_and_gauss`]'s, and the chain's length is
+/// what bounds the forward's speed (docs/performance.md item 39). The
+/// backward needs the Gaussian anyway and keeps 7.1.26, which shares it.
+#[inline(always)]
+fn erf_of_scaled<const FMA: bool>(x: f32) -> f32 {
+    let m = madd::<FMA>;
+    let z = x * FRAC_1_SQRT_2;
+    let a = z.abs().min(ERF_ONE_FROM);
+    let s = a * a;
+    let p = m(1.992_155e-8, s, -1.994_295_4e-6);
+    let p = m(m(m(p, s, 1.489_846_2e-4), s, 3.972_795e-3), s, 5.139_696e-2);
+    let p = m(m(p, s, 2.061_118_8e-1), s, 1.128_378_7);
+    let q = m(m(1.024_101e-3, s, 1.488_901_6e-2), s, 1.175_635_8e-1);
+    let q = m(m(q, s, 5.159_907e-1), s, 1.0);
+    let erf = if a >= ERF_ONE_FROM { 1.0 } else { a * p / q };
+    erf.copysign(z)
+}
+
 /// `gelu(v)` = `0.5 v (1 + erf(v / sqrt 2))`.
 #[inline(always)]
 fn gelu_of<const FMA: bool>(v: f32) -> f32 {
-    let (erf, _) = erf_and_gauss::<FMA>(v);
+    let erf = erf_of_scaled::<FMA>(v);
     let half = 0.5 * v;
     madd::<FMA>(half, erf, half)
 }
@@ -366,6 +395,31 @@ mod tests {
             1.0 - (-a * a).exp() / (a * std::f64::consts::PI.sqrt()) * s
         };
         v.copysign(x)
+    }
+
+    #[test]
+    fn forward_erf_is_within_its_bound_odd_and_exact_in_the_tails() {
+        for (name, erf) in [
+            ("fma", erf_of_scaled::<true> as fn(f32) -> f32),
+            ("no fma", erf_of_scaled::<false>),
+        ] {
+            let mut worst = 0f64;
+            // x = 0 .. 12, so a = x / sqrt 2 runs past ERF_ONE_FROM.
+            for i in 0..=200_000 {
+                let x = i as f32 * 6e-5;
+                let want = libm_erf(x as f64 / std::f64::consts::SQRT_2);
+                worst = worst.max((erf(x) as f64 - want).abs());
+                assert_eq!(erf(-x), -erf(x), "{name}: erf is odd at {x}");
+            }
+            // bench/reference/erf_fit.py: 4.0e-7 unfused; FMA rounds less.
+            assert!(worst < 5e-7, "{name}: max |erf error| {worst:e}");
+        }
+        // erf is exactly +-1 beyond the fit, so GELU is exactly v or 0.
+        for v in [5.6f32, 20.0, 1e4, f32::MAX] {
+            assert_eq!(gelu_of::<true>(v), v);
+            assert_eq!(gelu_of::<true>(-v), 0.0);
+            assert_eq!(gelu_of::<false>(-v), 0.0);
+        }
     }
 
     #[test]
