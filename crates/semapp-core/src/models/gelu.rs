@@ -149,9 +149,10 @@ const ERF_ONE_FROM: f32 = 3.92;
 /// (`bench/reference/erf_fit.py`: max abs error 4.3e-8 in f64, 4.0e-7
 /// evaluated in f32, against 5.3e-7 for 7.1.26 in f32). No exp: ten
 /// multiply-adds, three products and one division, a dependency chain
-/// about half as long as [`erf_and_gauss`]'s, and the chain's length is
-/// what bounds the forward's speed (docs/performance.md item 39). The
-/// backward needs the Gaussian anyway and keeps 7.1.26, which shares it.
+/// about half as long as [`erf_and_gauss`]'s: the profile put the old
+/// forward's time in its arithmetic rather than its memory traffic
+/// (docs/performance.md item 39). The backward needs the Gaussian anyway
+/// and keeps 7.1.26, which shares it.
 #[inline(always)]
 fn erf_of_scaled<const FMA: bool>(x: f32) -> f32 {
     let m = madd::<FMA>;
