@@ -76,16 +76,14 @@ def main():
         text = open(args.script, encoding="utf-8", errors="replace").read()
     except OSError as e:
         sys.exit(f"perf_shares: {e}")
-    samples = [s.strip() for s in text.split("\n\n") if s.strip()]
-    times = [t for t in map(time_of, samples) if t is not None]
-    start = min(times, default=0.0) + args.skip
+    samples = [(time_of(s), s) for s in (s.strip() for s in text.split("\n\n")) if s]
+    start = min((t for t, _ in samples if t is not None), default=0.0) + args.skip
     counts = collections.Counter()
     setup = 0
-    for sample in samples:
+    for t, sample in samples:
         frames = frames_of(sample)
         if not frames:
             continue
-        t = time_of(sample)
         if any(s in f for f in frames for s in SETUP) or (t is not None and t < start):
             setup += 1
             continue

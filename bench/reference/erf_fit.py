@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """The coefficients of the forward GELU's erf (crates/semapp-core/src/models/gelu.rs).
 
-Run (from the repository root, any Python 3 with numpy):
+Run (from the repository root, with any Python 3 that has numpy, such as
+the bench/.venv that bench/run.sh creates):
 
-    python3 bench/reference/erf_fit.py
+    bench/.venv/bin/python bench/reference/erf_fit.py
 
 erf(a) on [0, 3.92] as a * P(a^2) / Q(a^2), P of degree 6 and Q of degree 4
 with Q(0) = 1. Beyond 3.92, erf(a) is 1 in f32 (erfc(3.92) = 1.3e-8, under
