@@ -193,7 +193,8 @@ pub struct CropSampler {
     pub size: usize,
     /// Windows per scene (the paper: 300).
     pub per_scene: usize,
-    /// A window is kept when its ground-truth mass exceeds this fraction of the scene's.
+    /// A window is kept when its ground-truth mass exceeds this fraction of
+    /// the scene's (0: any window someone crossed; negative: every window).
     pub min_mass: f64,
     pub seed: u64,
 }

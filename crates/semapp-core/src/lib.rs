@@ -5,6 +5,7 @@
 //! (ground-truth grids), stored as scenes by [`dataset`], cut into training
 //! samples by [`crops`] and scored by [`metrics`].
 
+pub mod baselines;
 pub mod crops;
 pub mod dataset;
 pub mod eval;

@@ -20,6 +20,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::baselines::{BaselineError, LogLinearConfig, NetworkPrior, PriorKind};
 use crate::crops::{extract, CropSampler, CropWindow, Symmetry};
 use crate::dataset::{Scene, Target};
 use crate::grid::{Grid, Layers};
@@ -41,6 +42,10 @@ pub enum TrainError {
     Run { path: PathBuf, message: String },
     #[error("invalid training setup: {0}")]
     Setup(String),
+    #[error("fitting the prior: {0}")]
+    Prior(#[from] BaselineError),
+    #[error(transparent)]
+    Metrics(#[from] crate::metrics::MetricsError),
 }
 
 mod adamw;
@@ -74,6 +79,9 @@ pub enum TargetScale {
     /// weighs the many small densities (where KL is lost) far more than MSE
     /// on the densities themselves.
     SqrtMax,
+    /// Each map divided by its mean cell value (mean 1 per map): the
+    /// intensity scale of the Poisson objective.
+    Mean,
 }
 
 impl TargetScale {
@@ -166,6 +174,64 @@ impl Recipe {
     }
 }
 
+/// What a network is trained to predict, and against what.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "type")]
+pub enum Objective {
+    /// The paper's: outputs in [0, 1] (sigmoid / softmax pair), MSE for
+    /// the ViTs and binary cross entropy for the CNN, on scaled targets.
+    #[default]
+    Paper,
+    /// A log-intensity head `z` and the Poisson loss `mean(exp(z) − y z)`
+    /// against targets scaled to mean 1 per map ([`TargetScale::Mean`]).
+    /// For one map, its optimum over the total is the multinomial
+    /// likelihood, so minimising it minimises KL(P‖Q), the score. With a
+    /// `prior`, the network predicts a correction: `z = ln λ_prior + f(x)`,
+    /// the prior refitted on the run's training maps, and `f`'s last layer
+    /// starts at zero, so the untrained network is the prior exactly.
+    /// Distributions only (not speed).
+    Poisson { prior: Option<PriorKind> },
+}
+
+impl Objective {
+    pub fn prior(self) -> Option<PriorKind> {
+        match self {
+            Objective::Paper => None,
+            Objective::Poisson { prior } => prior,
+        }
+    }
+}
+
+impl std::str::FromStr for Objective {
+    type Err = String;
+    /// `paper`, `poisson`, `poisson+class-prior` or `poisson+log-linear`.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s.split_once('+') {
+            None if s == "paper" => Ok(Objective::Paper),
+            None if s == "poisson" => Ok(Objective::Poisson { prior: None }),
+            Some(("poisson", prior)) => Ok(Objective::Poisson {
+                prior: Some(prior.parse()?),
+            }),
+            _ => Err(format!(
+                "unknown objective \"{s}\": use paper, poisson, poisson+class-prior or \
+                 poisson+log-linear"
+            )),
+        }
+    }
+}
+
+/// What early stopping and the best checkpoint are chosen by.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// The training loss on fixed validation windows.
+    #[default]
+    ValLoss,
+    /// KL(P‖Q) of whole-map predictions of the validation maps (their
+    /// mean; distributions only): the score itself.
+    ValKl,
+}
+
 /// Everything a training run depends on (saved as `config.json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -181,6 +247,63 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Dataset directory the scenes were read from (for the record).
     pub dataset: String,
+    #[serde(default)]
+    pub objective: Objective,
+    #[serde(default)]
+    pub selection: Selection,
+    /// Sliding-window stride of whole-map validation ([`Selection::ValKl`]).
+    #[serde(default = "default_val_stride")]
+    pub val_stride: usize,
+    /// The log-linear prior's features and penalty (with `Poisson { prior: LogLinear }`).
+    #[serde(default)]
+    pub loglinear: LogLinearConfig,
+}
+
+fn default_val_stride() -> usize {
+    16
+}
+
+impl TrainConfig {
+    /// Refuses combinations that cannot train as configured.
+    pub fn validate(&self) -> Result<()> {
+        if self.recipe.batch_size == 0 {
+            return Err(TrainError::Setup("batch size must be at least 1".into()));
+        }
+        if self.recipe.epochs == 0 {
+            return Err(TrainError::Setup("epochs must be at least 1".into()));
+        }
+        if self.val_stride == 0 {
+            return Err(TrainError::Setup(
+                "validation stride must be at least 1".into(),
+            ));
+        }
+        let all_distributions = self.model.targets.iter().all(|t| t.is_distribution());
+        if let Objective::Poisson { .. } = self.objective {
+            if !all_distributions {
+                return Err(TrainError::Setup(
+                    "the Poisson objective models distributions (occupancy, dwell, stops), not speed"
+                        .into(),
+                ));
+            }
+            if self.target_scale != TargetScale::Mean {
+                return Err(TrainError::Setup(
+                    "the Poisson objective needs targets scaled to mean 1 per map (target scale \"mean\")"
+                        .into(),
+                ));
+            }
+        } else if self.target_scale == TargetScale::Mean {
+            return Err(TrainError::Setup(
+                "target scale \"mean\" is the Poisson objective's; the paper's outputs lie in [0, 1]"
+                    .into(),
+            ));
+        }
+        if self.selection == Selection::ValKl && !all_distributions {
+            return Err(TrainError::Setup(
+                "selection by validation KL needs distribution targets only".into(),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// One row of `metrics.csv`.
@@ -189,6 +312,10 @@ pub struct EpochRecord {
     pub epoch: usize,
     pub train_loss: f64,
     pub val_loss: f64,
+    /// Mean KL(P‖Q) of whole-map predictions of the validation maps, when
+    /// selection is by it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_kl: Option<f64>,
     pub lr: f64,
     pub seconds: f64,
 }
@@ -202,6 +329,11 @@ pub struct RunState {
     pub best_epoch: usize,
     pub history: Vec<EpochRecord>,
     pub stopped_early: bool,
+    /// With a prior and selection by validation KL: the untrained
+    /// network's (the prior's) validation KL. Training must beat it to be
+    /// kept; `best_epoch` 0 means no epoch did, and `best.bpk` is the prior.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_val_kl: Option<f64>,
 }
 
 /// Progress callbacks, so that the library stays free of terminal output.
@@ -240,16 +372,40 @@ pub fn scale_target(grid: &Grid, target: Target, scale: TargetScale) -> Grid {
                 g.data_mut().iter_mut().for_each(|v| *v = (*v / m).sqrt());
             }
         }
+        TargetScale::Mean => {
+            let m = g.sum() / g.len().max(1) as f64;
+            if m > 0.0 {
+                g.data_mut()
+                    .iter_mut()
+                    .for_each(|v| *v = (*v as f64 / m) as f32);
+            }
+        }
     }
     g
 }
 
-/// A scene prepared for training: its targets already scaled.
+/// A scene prepared for training: its targets already scaled, and with a
+/// prior, the prior's log-intensity per target (`[targets, H, W]`).
 struct PreparedScene {
     scene: Scene,
+    offset: Option<Layers>,
 }
 
-fn prepare(scene: &Scene, targets: &[Target], scale: TargetScale) -> Result<PreparedScene> {
+/// The prior's log-intensity of `scene` for each target (`[targets, H, W]`).
+fn prior_offsets(priors: &[NetworkPrior], scene: &Scene) -> Result<Layers> {
+    let grids = priors
+        .iter()
+        .map(|p| p.log_intensity(scene))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    Layers::stack(&grids).ok_or_else(|| TrainError::Setup("a prior for no target".into()))
+}
+
+fn prepare(
+    scene: &Scene,
+    targets: &[Target],
+    scale: TargetScale,
+    priors: &[NetworkPrior],
+) -> Result<PreparedScene> {
     let mut s = scene.clone();
     for &t in targets {
         let g = scene.target(t).ok_or_else(|| {
@@ -263,7 +419,12 @@ fn prepare(scene: &Scene, targets: &[Target], scale: TargetScale) -> Result<Prep
             Target::Speed => s.speed = Some(scaled),
         }
     }
-    Ok(PreparedScene { scene: s })
+    let offset = if priors.is_empty() {
+        None
+    } else {
+        Some(prior_offsets(priors, scene)?)
+    };
+    Ok(PreparedScene { scene: s, offset })
 }
 
 /// One sample: which scene, window and symmetry.
@@ -295,22 +456,64 @@ fn sample_refs(
     Ok(out)
 }
 
+/// A training batch: inputs, targets and (with a prior) the prior's log-intensities.
+struct Batch {
+    x: Tensor<4>,
+    y: Tensor<4>,
+    offset: Option<Tensor<4>>,
+}
+
 fn make_batch(
     scenes: &[PreparedScene],
     refs: &[SampleRef],
     targets: &[Target],
     device: &Device,
-) -> Result<(Tensor<4>, Tensor<4>)> {
+) -> Result<Batch> {
     let mut inputs = Vec::with_capacity(refs.len());
     let mut outs = Vec::with_capacity(refs.len());
+    let mut offsets = Vec::new();
     for r in refs {
-        let c = extract(&scenes[r.scene].scene, r.window, targets, r.symmetry)?;
+        let s = &scenes[r.scene];
+        let c = extract(&s.scene, r.window, targets, r.symmetry)?;
         inputs.push(c.input);
         outs.push(c.target);
+        if let Some(o) = &s.offset {
+            let w = r.window;
+            offsets.push(r.symmetry.apply(&o.window(w.col, w.row, w.size, w.size)));
+        }
     }
     let ir: Vec<&Layers> = inputs.iter().collect();
     let or: Vec<&Layers> = outs.iter().collect();
-    Ok((batch_tensor(&ir, device), batch_tensor(&or, device)))
+    let offset = (!offsets.is_empty()).then(|| {
+        let refs: Vec<&Layers> = offsets.iter().collect();
+        batch_tensor(&refs, device)
+    });
+    Ok(Batch {
+        x: batch_tensor(&ir, device),
+        y: batch_tensor(&or, device),
+        offset,
+    })
+}
+
+/// The network's output under `objective`: the paper's activations, or
+/// the log-intensity (plus the prior's, when there is one).
+fn output(
+    net: &Network,
+    objective: Objective,
+    x: Tensor<4>,
+    mask: Option<&PatchMask>,
+    offset: Option<Tensor<4>>,
+) -> Tensor<4> {
+    match objective {
+        Objective::Paper => net.forward(x, mask),
+        Objective::Poisson { .. } => {
+            let z = net.log_intensity(x, mask);
+            match offset {
+                Some(o) => z + o,
+                None => z,
+            }
+        }
+    }
 }
 
 /// Collects the parameters that get no weight decay: biases and norm
@@ -371,9 +574,34 @@ pub fn learning_rate(recipe: &Recipe, kind: ModelKind, t: f64, global_step: usiz
     recipe.min_lr + (lr - recipe.min_lr) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
 }
 
-/// The loss of a batch: MSE for the ViTs (the mean over patches of the
-/// per-patch mean squared error, equal to the plain mean for equal patches),
-/// binary cross entropy for the CNN.
+/// Log-intensities are clamped here in the Poisson loss: `exp` of more
+/// stays finite in f32, and no map's cell is 10^6 times its mean.
+const MAX_LOG_INTENSITY: f32 = 14.0;
+
+/// The Poisson loss `mean(exp(z) − y z)` of log-intensities `z` against
+/// targets `y` (mean 1 per map); its minimum over `z` is at `exp(z) = y`.
+pub fn poisson_loss(z: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
+    let z = z.clamp_max(MAX_LOG_INTENSITY);
+    (z.clone().exp() - target * z).mean()
+}
+
+/// The loss of a batch under `objective`: [`poisson_loss`], or the paper's
+/// ([`loss`]).
+pub fn objective_loss(
+    objective: Objective,
+    kind: ModelKind,
+    pred: Tensor<4>,
+    target: Tensor<4>,
+) -> Tensor<1> {
+    match objective {
+        Objective::Paper => loss(kind, pred, target),
+        Objective::Poisson { .. } => poisson_loss(pred, target),
+    }
+}
+
+/// The paper's loss of a batch: MSE for the ViTs (the mean over patches of
+/// the per-patch mean squared error, equal to the plain mean for equal
+/// patches), binary cross entropy for the CNN.
 pub fn loss(kind: ModelKind, pred: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
     match kind {
         ModelKind::Semapp => {
@@ -385,6 +613,9 @@ pub fn loss(kind: ModelKind, pred: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
         _ => (pred - target).powi_scalar(2).mean(),
     }
 }
+
+/// The file of a run's fitted priors.
+pub const PRIOR_FILE: &str = "prior.json";
 
 /// A training run in a directory.
 pub struct Trainer {
@@ -430,6 +661,7 @@ fn save_net(net: &Network, path: &Path) -> Result<()> {
 impl Trainer {
     /// Starts a new run in `dir` (which must not hold a run yet).
     pub fn create(config: TrainConfig, dir: &Path, device: Device) -> Result<Self> {
+        config.validate()?;
         if dir.join("config.json").exists() {
             return Err(TrainError::Setup(format!(
                 "{} already holds a run; use --resume to continue it or choose another --out",
@@ -464,6 +696,39 @@ impl Trainer {
         }
     }
 
+    /// The run's priors, one per target (none without one): fitted on the
+    /// run's training maps only, saved as `prior.json` the first time and
+    /// read back from there afterwards.
+    fn priors(&self, scenes: &[Scene]) -> Result<Vec<NetworkPrior>> {
+        let Some(kind) = self.config.objective.prior() else {
+            return Ok(Vec::new());
+        };
+        let path = self.dir.join(PRIOR_FILE);
+        if path.exists() {
+            return read_json(&path);
+        }
+        let train: Vec<&Scene> = self
+            .config
+            .train_scenes
+            .iter()
+            .map(|n| {
+                scenes
+                    .iter()
+                    .find(|s| &s.meta.name == n)
+                    .ok_or_else(|| TrainError::Setup(format!("scene {n} not given")))
+            })
+            .collect::<Result<_>>()?;
+        let priors = self
+            .config
+            .model
+            .targets
+            .iter()
+            .map(|&t| NetworkPrior::fit(kind, &train, t, &self.config.loglinear))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        write_json(&path, &priors)?;
+        Ok(priors)
+    }
+
     /// Trains until `recipe.epochs` or early stopping, continuing from the
     /// last finished epoch if the run has one. `scenes` must contain the
     /// configured training and validation scenes.
@@ -487,19 +752,36 @@ impl Trainer {
                 .find(|s| s.meta.name == name)
                 .ok_or_else(|| TrainError::Setup(format!("scene {name} not given")))
         };
+        cfg.validate()?;
+        if cfg.train_scenes.is_empty() {
+            return Err(TrainError::Setup("no training scene".into()));
+        }
+        let priors = self.priors(scenes)?;
         let train: Vec<PreparedScene> = cfg
             .train_scenes
             .iter()
-            .map(|n| prepare(find(n)?, &spec.targets, cfg.target_scale))
+            .map(|n| prepare(find(n)?, &spec.targets, cfg.target_scale, &priors))
             .collect::<Result<_>>()?;
         let val: Vec<PreparedScene> = cfg
             .val_scenes
             .iter()
-            .map(|n| prepare(find(n)?, &spec.targets, cfg.target_scale))
+            .map(|n| prepare(find(n)?, &spec.targets, cfg.target_scale, &priors))
             .collect::<Result<_>>()?;
-        if train.is_empty() {
-            return Err(TrainError::Setup("no training scene".into()));
-        }
+        let val_truth: Vec<Vec<&Grid>> = cfg
+            .val_scenes
+            .iter()
+            .map(|n| {
+                let s = find(n)?;
+                spec.targets
+                    .iter()
+                    .map(|&t| {
+                        s.target(t).ok_or_else(|| {
+                            TrainError::Setup(format!("scene {n} has no {t} ground truth"))
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<_>>()?;
         for s in train.iter().chain(&val) {
             if s.scene.semantics.channels() != spec.in_channels() {
                 return Err(TrainError::Setup(format!(
@@ -526,6 +808,7 @@ impl Trainer {
             best_epoch: 0,
             history: Vec::new(),
             stopped_early: false,
+            prior_val_kl: None,
         });
         let (mut net, mut optim) = if state.epochs_done > 0 {
             let net = Network::load(spec, &self.dir.join("last.bpk"), &device)?;
@@ -539,11 +822,28 @@ impl Trainer {
         } else {
             device.seed(cfg.seed);
             let net = spec.init(&device)?;
+            // A correction to a prior starts at zero: the untrained network
+            // predicts the prior exactly.
+            let net = if priors.is_empty() {
+                net
+            } else {
+                net.zero_head()
+            };
             let optim = optimizer(&net, spec, &cfg.recipe);
             (net, optim)
         };
         let bs = cfg.recipe.batch_size.max(1);
         let steps = train_refs.len().div_ceil(bs);
+        if state.epochs_done == 0
+            && !priors.is_empty()
+            && cfg.selection == Selection::ValKl
+            && !val.is_empty()
+        {
+            let kl = validation_kl(&net.valid(), cfg, &val, &val_truth, bs, &self.device)?;
+            state.prior_val_kl = Some(kl);
+            state.best_val = kl;
+            save_net(&net, &self.dir.join("best.bpk"))?;
+        }
         while state.epochs_done < cfg.recipe.epochs.min(stop_after) && !state.stopped_early {
             let epoch = state.epochs_done;
             let start = Instant::now();
@@ -559,7 +859,7 @@ impl Trainer {
             let mut lr = 0.0;
             for (step, chunk) in order.chunks(bs).enumerate() {
                 let refs: Vec<SampleRef> = chunk.iter().map(|&i| train_refs[i]).collect();
-                let (x, y) = make_batch(&train, &refs, &spec.targets, &device)?;
+                let batch = make_batch(&train, &refs, &spec.targets, &device)?;
                 let t = epoch as f64 + step as f64 / steps as f64;
                 lr = learning_rate(&cfg.recipe, spec.kind, t, epoch * steps + step);
                 let mask = (spec.mask_ratio > 0.0).then(|| {
@@ -569,8 +869,8 @@ impl Trainer {
                     };
                     PatchMask::random(refs.len(), patches, spec.mask_ratio, &mut mrng)
                 });
-                let pred = net.forward(x, mask.as_ref());
-                let l = loss(spec.kind, pred, y);
+                let pred = output(&net, cfg.objective, batch.x, mask.as_ref(), batch.offset);
+                let l = objective_loss(cfg.objective, spec.kind, pred, batch.y);
                 let lv = l.clone().into_scalar::<f32>() as f64;
                 let grads = GradientsParams::from_grads(l.backward(), &net);
                 net = optim.step(lr, net, grads);
@@ -581,18 +881,31 @@ impl Trainer {
             let val_loss = if val_refs.is_empty() {
                 train_loss
             } else {
-                evaluate(&net.valid(), spec, &val, &val_refs, bs, &self.device)?
+                evaluate(&net.valid(), cfg, &val, &val_refs, bs, &self.device)?
+            };
+            let val_kl = match cfg.selection {
+                Selection::ValKl if !val.is_empty() => Some(validation_kl(
+                    &net.valid(),
+                    cfg,
+                    &val,
+                    &val_truth,
+                    bs,
+                    &self.device,
+                )?),
+                _ => None,
             };
             let record = EpochRecord {
                 epoch: epoch + 1,
                 train_loss,
                 val_loss,
+                val_kl,
                 lr,
                 seconds: start.elapsed().as_secs_f64(),
             };
-            let improved = val_loss < state.best_val;
+            let selected = val_kl.unwrap_or(val_loss);
+            let improved = selected < state.best_val;
             if improved {
-                state.best_val = val_loss;
+                state.best_val = selected;
                 state.best_epoch = epoch + 1;
                 save_net(&net, &self.dir.join("best.bpk"))?;
             }
@@ -622,26 +935,68 @@ impl Trainer {
 /// Mean validation loss over fixed crops (no masking, no dropout).
 fn evaluate(
     net: &Network,
-    spec: &ModelSpec,
+    cfg: &TrainConfig,
     scenes: &[PreparedScene],
     refs: &[SampleRef],
     bs: usize,
     device: &Device,
 ) -> Result<f64> {
+    let spec = &cfg.model;
     let mut total = 0.0;
     for chunk in refs.chunks(bs) {
-        let (x, y) = make_batch(scenes, chunk, &spec.targets, device)?;
-        let l = loss(spec.kind, net.forward(x, None), y).into_scalar::<f32>() as f64;
+        let b = make_batch(scenes, chunk, &spec.targets, device)?;
+        let pred = output(net, cfg.objective, b.x, None, b.offset);
+        let l = objective_loss(cfg.objective, spec.kind, pred, b.y).into_scalar::<f32>() as f64;
         total += l * chunk.len() as f64;
     }
     Ok(total / refs.len().max(1) as f64)
 }
 
+/// Mean over validation maps and targets of KL(P‖Q) of whole-map
+/// predictions (sliding windows at `val_stride`), as the test maps are scored.
+fn validation_kl(
+    net: &Network,
+    cfg: &TrainConfig,
+    scenes: &[PreparedScene],
+    truth: &[Vec<&Grid>],
+    bs: usize,
+    device: &Device,
+) -> Result<f64> {
+    let (mut total, mut n) = (0.0, 0usize);
+    let size = cfg.crops.size;
+    for (s, truth) in scenes.iter().zip(truth) {
+        let sem = &s.scene.semantics;
+        let (w, h) = (sem.width().max(size), sem.height().max(size));
+        let windows = crate::crops::sliding_windows(w, h, size, cfg.val_stride)?;
+        let map = MapPredictor {
+            net,
+            spec: &cfg.model,
+            objective: cfg.objective,
+            target_scale: cfg.target_scale,
+            device,
+        };
+        let (raw, _) = map.assemble(sem, &windows, bs)?;
+        let grids = map.finish(raw, s.offset.as_ref());
+        for (g, t) in grids.iter().zip(truth) {
+            total += crate::metrics::kl_divergence(
+                t.data(),
+                g.data(),
+                g.width(),
+                g.height(),
+                crate::metrics::PAPER_EPS,
+            )?;
+            n += 1;
+        }
+    }
+    Ok(total / n.max(1) as f64)
+}
+
 fn write_metrics(dir: &Path, history: &[EpochRecord]) -> Result<()> {
-    let mut csv = String::from("epoch,train_loss,val_loss,lr,seconds\n");
+    let mut csv = String::from("epoch,train_loss,val_loss,val_kl,lr,seconds\n");
     for r in history {
+        let kl = r.val_kl.map_or(String::new(), |v| format!("{v:.6}"));
         csv.push_str(&format!(
-            "{},{:.8},{:.8},{:.6e},{:.2}\n",
+            "{},{:.8},{:.8},{kl},{:.6e},{:.2}\n",
             r.epoch, r.train_loss, r.val_loss, r.lr, r.seconds
         ));
     }
@@ -656,79 +1011,27 @@ fn write_metrics(dir: &Path, history: &[EpochRecord]) -> Result<()> {
     std::fs::rename(&tmp, &path).map_err(io(&path))
 }
 
-/// A trained model ready to predict.
-pub struct Predictor {
-    pub spec: ModelSpec,
-    pub net: Network,
-    /// Crop side the model was trained on.
-    pub crop_size: usize,
-    /// How the training targets were scaled (predictions are mapped back).
-    pub target_scale: TargetScale,
-    device: Device,
+/// Whole-map prediction with a network in memory (trained or training).
+struct MapPredictor<'a> {
+    net: &'a Network,
+    spec: &'a ModelSpec,
+    objective: Objective,
+    target_scale: TargetScale,
+    device: &'a Device,
 }
 
-impl Predictor {
-    /// A predictor for a network already in memory (e.g. freshly built, for
-    /// benchmarks); `net` should be on `device` and in validation mode, its
-    /// outputs on the default (max) target scale.
-    pub fn new(spec: ModelSpec, net: Network, crop_size: usize, device: Device) -> Self {
-        Self {
-            spec,
-            net,
-            crop_size,
-            target_scale: TargetScale::Max,
-            device,
-        }
-    }
-
-    /// Loads the best (or, with `last`, the latest) weights of a run.
-    pub fn load(run_dir: &Path, last: bool, device: Device) -> Result<Self> {
-        let config: TrainConfig = read_json(&run_dir.join("config.json"))?;
-        let file = if last { "last.bpk" } else { "best.bpk" };
-        let path = run_dir.join(file);
-        if !path.exists() {
-            return Err(TrainError::Run {
-                path,
-                message: "no weights yet (has an epoch finished?)".into(),
-            });
-        }
-        let net = Network::load(&config.model, &path, &device)?.valid();
-        Ok(Self {
-            spec: config.model,
-            net,
-            crop_size: config.crops.size,
-            target_scale: config.target_scale,
-            device,
-        })
-    }
-
-    /// Predicts `[targets, S, S]` for each crop.
-    pub fn predict_crops(&self, crops: &[&Layers], mask_ratio: f64, seed: u64) -> Vec<Layers> {
-        if crops.is_empty() {
-            return Vec::new();
-        }
-        let x = batch_tensor(crops, &self.device);
-        let mask = match (&self.net, mask_ratio > 0.0) {
-            (Network::Vit(v), true) => Some(PatchMask::random(
-                crops.len(),
-                v.num_patches(),
-                mask_ratio,
-                &mut mask_rng(seed),
-            )),
-            _ => None,
-        };
-        unbatch(self.net.forward(x, mask.as_ref()))
-    }
-
-    /// Whole-map prediction: every window's prediction, averaged over
-    /// overlaps, then mapped back to physical units (distributions normalised
-    /// to sum 1, speed in m/s). Returns one grid per target.
-    pub fn predict_map(
+impl MapPredictor<'_> {
+    /// Every window's output, averaged over overlaps, `[targets, H, W]` on
+    /// the map's own extent: the paper's activations mapped back to the
+    /// max scale, or log-intensities (averaged in log space, so windows
+    /// agree on one scale: the Poisson loss fixes each cell's absolute
+    /// intensity, not only its share of a window). Also the coverage.
+    fn assemble(
         &self,
         semantics: &Layers,
         windows: &[CropWindow],
         batch: usize,
-    ) -> Result<(Vec<Grid>, f64)> {
+    ) -> Result<(Layers, f64)> {
         let size = windows.first().map_or(0, |w| w.size);
         let padded = crate::crops::pad_to(semantics, size);
         let mut asm = crate::crops::MapAssembler::new(
@@ -746,13 +1049,17 @@ impl Predictor {
                 .map(|w| padded.window(w.col, w.row, w.size, w.size))
                 .collect();
             let refs: Vec<&Layers> = crops.iter().collect();
-            for (w, mut p) in chunk.iter().zip(self.predict_crops(&refs, 0.0, 0)) {
-                for (i, &t) in self.spec.targets.iter().enumerate() {
-                    if t != Target::Speed {
-                        let scale = self.target_scale;
-                        p.channel_mut(i)
-                            .iter_mut()
-                            .for_each(|v| *v = scale.unscale(*v));
+            let x = batch_tensor(&refs, self.device);
+            let out = unbatch(output(self.net, self.objective, x, None, None));
+            for (w, mut p) in chunk.iter().zip(out) {
+                if self.objective == Objective::Paper {
+                    for (i, &t) in self.spec.targets.iter().enumerate() {
+                        if t != Target::Speed {
+                            let scale = self.target_scale;
+                            p.channel_mut(i)
+                                .iter_mut()
+                                .for_each(|v| *v = scale.unscale(*v));
+                        }
                     }
                 }
                 asm.add(*w, &p)?;
@@ -760,23 +1067,179 @@ impl Predictor {
         }
         let coverage = asm.coverage();
         let full = asm.finish();
-        let full = full.window(0, 0, semantics.width(), semantics.height());
-        let grids = self
-            .spec
+        Ok((
+            full.window(0, 0, semantics.width(), semantics.height()),
+            coverage,
+        ))
+    }
+
+    /// Physical units from [`MapPredictor::assemble`]'s output: distributions
+    /// summing to 1 (a softmax of the log-intensities plus the prior's
+    /// `offset`, under the Poisson objective), speed in m/s.
+    fn finish(&self, raw: Layers, offset: Option<&Layers>) -> Vec<Grid> {
+        self.spec
             .targets
             .iter()
             .enumerate()
             .map(|(i, &t)| {
-                let mut g = full.channel_grid(i);
+                let mut g = raw.channel_grid(i);
                 if t == Target::Speed {
                     g.data_mut().iter_mut().for_each(|v| *v *= SPEED_SCALE_MPS);
-                } else {
-                    g.normalize_sum();
+                    return g;
                 }
+                if let Objective::Poisson { .. } = self.objective {
+                    let mut z: Vec<f64> = g.data().iter().map(|&v| v as f64).collect();
+                    if let Some(o) = offset {
+                        for (z, &o) in z.iter_mut().zip(o.channel(i)) {
+                            *z += o as f64;
+                        }
+                    }
+                    let q = crate::baselines::loglinear::softmax(&z);
+                    for (v, q) in g.data_mut().iter_mut().zip(q) {
+                        *v = q as f32;
+                    }
+                }
+                g.normalize_sum();
                 g
             })
-            .collect();
-        Ok((grids, coverage))
+            .collect()
+    }
+}
+
+/// A trained model ready to predict.
+pub struct Predictor {
+    pub spec: ModelSpec,
+    pub net: Network,
+    /// Crop side the model was trained on.
+    pub crop_size: usize,
+    /// How the training targets were scaled (predictions are mapped back).
+    pub target_scale: TargetScale,
+    pub objective: Objective,
+    /// The fitted priors the network corrects, one per target (or none).
+    pub priors: Vec<NetworkPrior>,
+    device: Device,
+}
+
+impl Predictor {
+    /// A predictor for a network already in memory (e.g. freshly built, for
+    /// benchmarks); `net` should be on `device` and in validation mode, its
+    /// outputs on the default (max) target scale.
+    pub fn new(spec: ModelSpec, net: Network, crop_size: usize, device: Device) -> Self {
+        Self {
+            spec,
+            net,
+            crop_size,
+            target_scale: TargetScale::Max,
+            objective: Objective::Paper,
+            priors: Vec::new(),
+            device,
+        }
+    }
+
+    /// Loads the best (or, with `last`, the latest) weights of a run.
+    pub fn load(run_dir: &Path, last: bool, device: Device) -> Result<Self> {
+        let config_path = run_dir.join("config.json");
+        if !config_path.exists() {
+            return Err(TrainError::Run {
+                path: config_path,
+                message: "not found: is this a run directory (made by `semapp train`)?".into(),
+            });
+        }
+        let config: TrainConfig = read_json(&config_path)?;
+        let file = if last { "last.bpk" } else { "best.bpk" };
+        let path = run_dir.join(file);
+        if !path.exists() {
+            return Err(TrainError::Run {
+                path,
+                message: "no weights yet (has an epoch finished?)".into(),
+            });
+        }
+        let priors = if config.objective.prior().is_some() {
+            read_json(&run_dir.join(PRIOR_FILE))?
+        } else {
+            Vec::new()
+        };
+        let net = Network::load(&config.model, &path, &device)?.valid();
+        Ok(Self {
+            spec: config.model,
+            net,
+            crop_size: config.crops.size,
+            target_scale: config.target_scale,
+            objective: config.objective,
+            priors,
+            device,
+        })
+    }
+
+    /// Predicts `[targets, S, S]` for each crop: the paper's activations,
+    /// or under the Poisson objective the log-intensity correction `f(x)`
+    /// (without the prior's log-intensity, which depends on the whole map).
+    pub fn predict_crops(&self, crops: &[&Layers], mask_ratio: f64, seed: u64) -> Vec<Layers> {
+        if crops.is_empty() {
+            return Vec::new();
+        }
+        let x = batch_tensor(crops, &self.device);
+        let mask = match (&self.net, mask_ratio > 0.0) {
+            (Network::Vit(v), true) => Some(PatchMask::random(
+                crops.len(),
+                v.num_patches(),
+                mask_ratio,
+                &mut mask_rng(seed),
+            )),
+            _ => None,
+        };
+        unbatch(output(&self.net, self.objective, x, mask.as_ref(), None))
+    }
+
+    fn map_predictor(&self) -> MapPredictor<'_> {
+        MapPredictor {
+            net: &self.net,
+            spec: &self.spec,
+            objective: self.objective,
+            target_scale: self.target_scale,
+            device: &self.device,
+        }
+    }
+
+    /// Whole-map prediction from semantics alone: every window's
+    /// prediction, averaged over overlaps, then mapped back to physical
+    /// units (distributions normalised to sum 1, speed in m/s). Returns one
+    /// grid per target and the coverage. A run that corrects a prior needs
+    /// the whole scene: use [`Predictor::predict_scene`].
+    pub fn predict_map(
+        &self,
+        semantics: &Layers,
+        windows: &[CropWindow],
+        batch: usize,
+    ) -> Result<(Vec<Grid>, f64)> {
+        if !self.priors.is_empty() {
+            return Err(TrainError::Setup(
+                "this run corrects a prior, which needs the scene's cell size: predict a scene"
+                    .into(),
+            ));
+        }
+        let map = self.map_predictor();
+        let (raw, coverage) = map.assemble(semantics, windows, batch)?;
+        Ok((map.finish(raw, None), coverage))
+    }
+
+    /// Whole-map prediction of a scene, with the run's prior when it has one
+    /// (the prior was fitted on the run's training maps; the scene's own
+    /// ground truth is never read).
+    pub fn predict_scene(
+        &self,
+        scene: &Scene,
+        windows: &[CropWindow],
+        batch: usize,
+    ) -> Result<(Vec<Grid>, f64)> {
+        let map = self.map_predictor();
+        let (raw, coverage) = map.assemble(&scene.semantics, windows, batch)?;
+        let offset = if self.priors.is_empty() {
+            None
+        } else {
+            Some(prior_offsets(&self.priors, scene)?)
+        };
+        Ok((map.finish(raw, offset.as_ref()), coverage))
     }
 }
 
@@ -784,9 +1247,44 @@ impl Predictor {
 mod tests {
     use super::*;
 
+    /// The Poisson loss is smallest at `exp(z) = y` cell by cell (so its
+    /// softmax over a map is the normalised target: KL 0), and keeps
+    /// pushing `z` down where nobody walked.
+    #[test]
+    fn poisson_loss_optimum_is_the_target() {
+        let device = Device::flex();
+        let y = [0.5f32, 2.0, 1.5, 0.0];
+        let t =
+            |v: &[f32]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 1, 2, 2]), &device);
+        let at = |z: &[f32]| poisson_loss(t(z), t(&y)).into_scalar::<f32>();
+        let best = [0.5f32.ln(), 2.0f32.ln(), 1.5f32.ln(), -8.0];
+        let l0 = at(&best);
+        for cell in 0..3 {
+            for d in [-0.05f32, 0.05] {
+                let mut z = best;
+                z[cell] += d;
+                assert!(at(&z) > l0, "cell {cell} step {d}");
+            }
+        }
+        let mut lower = best;
+        lower[3] = -9.0;
+        assert!(at(&lower) < l0);
+        // By hand: mean of exp(z) - y z over the four cells.
+        let z = [0.0f32, 1.0, -1.0, 0.5];
+        let want: f32 = z.iter().zip(&y).map(|(z, y)| z.exp() - y * z).sum::<f32>() / 4.0;
+        assert!((at(&z) - want).abs() < 1e-6);
+        // The softmax of the optimum is the normalised target.
+        let q = crate::baselines::loglinear::softmax(&best.map(|v| v as f64));
+        for (q, y) in q.iter().zip(y) {
+            assert!((q - y as f64 / 4.0).abs() < 1e-3, "{q} vs {y}");
+        }
+    }
+
     #[test]
     fn target_scales_by_hand_and_sqrt_round_trips() {
         let g = Grid::from_vec(2, 2, vec![0.0, 0.1, 0.4, 0.5]).unwrap();
+        let mean = scale_target(&g, Target::Occupancy, TargetScale::Mean);
+        assert_eq!(mean.data(), &[0.0, 0.4, 1.6, 2.0]);
         let max = scale_target(&g, Target::Occupancy, TargetScale::Max);
         assert_eq!(max.data(), &[0.0, 0.2, 0.8, 1.0]);
         let sum = scale_target(&g, Target::Occupancy, TargetScale::Sum);

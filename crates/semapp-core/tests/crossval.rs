@@ -4,12 +4,15 @@ mod common;
 
 use burn::prelude::Device;
 use common::stripes;
+use semapp_core::baselines::LogLinearConfig;
 use semapp_core::crops::{CropSampler, Symmetry};
 use semapp_core::dataset::Target;
 use semapp_core::eval::crossval::{
-    run_crossval, CrossvalConfig, CrossvalObserver, GroundDistanceName, Method,
+    fold_split, read_prediction, run_crossval, scene_of, CrossvalConfig, CrossvalObserver,
+    GroundDistanceName, GroupBy, Method,
 };
-use semapp_core::train::{Recipe, TargetScale, TrainObserver};
+use semapp_core::eval::report::INFO_GAIN;
+use semapp_core::train::{Recipe, Selection, TargetScale, TrainObserver};
 
 /// Training seeds burn's process-wide random generator: tests that train
 /// must not run at the same time, or they draw from each other's streams.
@@ -56,6 +59,9 @@ fn config() -> CrossvalConfig {
         stride: 8,
         ground: GroundDistanceName::Manhattan,
         dataset: String::new(),
+        group_by: GroupBy::Map,
+        loglinear: LogLinearConfig::default(),
+        selection: Selection::ValKl,
     }
 }
 
@@ -203,4 +209,145 @@ fn speed_is_scored_in_metres_per_second_where_people_passed() {
     assert_eq!(report.pairwise[0].b_wins, 3);
     let md = std::fs::read_to_string(tmp.path().join("report.md")).unwrap();
     assert!(md.contains("speed MAE (m/s)"), "{md}");
+}
+
+/// Nothing about a test map but its semantics reaches what is fitted for
+/// its fold: replacing its ground truth changes no method's prediction of
+/// it (baselines, and a network correcting a prior refitted in the fold).
+#[test]
+fn test_map_ground_truth_never_reaches_a_prediction() {
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let mut cfg = config();
+    cfg.methods = vec![
+        Method::ClassPrior,
+        Method::LogLinear,
+        Method::parse("semapp2/poisson+log-linear", 0.0).unwrap(),
+        Method::parse("semapp/poisson+class-prior", 0.0).unwrap(),
+    ];
+    cfg.folds = vec!["a".into()];
+    cfg.vit_recipe.epochs = 1;
+    cfg.cnn_recipe.epochs = 1;
+    let scenes = vec![
+        stripes("a", 0),
+        stripes("b", 3),
+        stripes("c", 6),
+        stripes("d", 8),
+    ];
+    let mut altered = scenes.clone();
+    // Everyone walks on the terrain of "a" instead.
+    let occ = altered[0].occupancy.as_mut().unwrap();
+    for (v, &pave) in occ
+        .data_mut()
+        .iter_mut()
+        .zip(scenes[0].semantics.channel(0))
+    {
+        *v = if pave > 0.5 { 0.0 } else { 1.0 };
+    }
+    occ.normalize_sum();
+    let tmp = tempfile::tempdir().unwrap();
+    let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
+    let r1 = run_crossval(&cfg, &scenes, &one, Device::flex(), &Quiet).unwrap();
+    let r2 = run_crossval(&cfg, &altered, &two, Device::flex(), &Quiet).unwrap();
+    // The networks' learning curves reach the report, validation KL included.
+    let curve = &r1
+        .per_map
+        .iter()
+        .find(|r| r.method == "semapp2-tiny-poisson-ll")
+        .unwrap()
+        .curve;
+    assert_eq!(curve.len(), 1);
+    assert!(curve[0].val_kl.is_some());
+    assert!(r1
+        .to_markdown()
+        .contains("Learning curve: semapp2-tiny-poisson-ll"));
+    for m in &cfg.methods {
+        let label = m.label();
+        let p1 = read_prediction(&one, "a", &label).unwrap();
+        let p2 = read_prediction(&two, "a", &label).unwrap();
+        assert_eq!(p1.data(), p2.data(), "{label}: the prediction moved");
+        let kl = |r: &semapp_core::eval::report::CrossvalReport| {
+            r.per_map
+                .iter()
+                .find(|x| x.method == label)
+                .unwrap()
+                .metrics
+                .get("kl")
+                .unwrap()
+        };
+        // The scores did see the change (the test is not vacuous).
+        assert!((kl(&r1) - kl(&r2)).abs() > 1e-3, "{label}");
+    }
+}
+
+#[test]
+fn scene_grouping_keeps_sibling_views_out_of_training() {
+    assert_eq!(scene_of("stanford_coupa3"), "stanford_coupa");
+    assert_eq!(scene_of("stanford_gates12"), "stanford_gates");
+    assert_eq!(scene_of("plaza"), "plaza");
+    assert_eq!(scene_of("42"), "42");
+    let scenes: Vec<_> = ["p0", "p1", "p2", "q0", "q1", "r0"]
+        .iter()
+        .enumerate()
+        .map(|(i, n)| stripes(n, i))
+        .collect();
+    let mut cfg = config();
+    cfg.val_count = 1;
+    let (train, val) = fold_split(&cfg, &scenes, "p1");
+    assert_eq!(train.len() + val.len(), 5);
+    cfg.group_by = GroupBy::Scene;
+    let (train, val) = fold_split(&cfg, &scenes, "p1");
+    let used: Vec<&String> = train.iter().chain(&val).collect();
+    assert_eq!(used.len(), 3, "{used:?}");
+    assert!(used.iter().all(|n| !n.starts_with('p')), "{used:?}");
+}
+
+#[test]
+fn reports_give_the_information_gain_over_the_class_prior() {
+    let mut cfg = config();
+    cfg.methods = vec![Method::Uniform, Method::ClassPrior, Method::LogLinear];
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let report = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
+    for r in &report.per_map {
+        let cp = report
+            .per_map
+            .iter()
+            .find(|x| x.test == r.test && x.method == "class-prior")
+            .unwrap();
+        let want = cp.metrics.get("kl").unwrap() - r.metrics.get("kl").unwrap();
+        assert_eq!(
+            r.metrics.get(INFO_GAIN),
+            Some(want),
+            "{} {}",
+            r.test,
+            r.method
+        );
+    }
+    let md = std::fs::read_to_string(tmp.path().join("report.md")).unwrap();
+    assert!(md.contains("info gain (nats)"), "{md}");
+}
+
+#[test]
+fn methods_name_their_objective() {
+    let label = |s: &str| Method::parse(s, 0.75).unwrap().label();
+    assert_eq!(label("semapp2"), "semapp2-tiny");
+    assert_eq!(label("semapp2/paper"), "semapp2-tiny");
+    assert_eq!(label("semapp2:small/poisson"), "semapp2-small-poisson");
+    assert_eq!(
+        label("mae-semapp2/poisson+class-prior"),
+        "mae-semapp2-tiny-m75-poisson-cp"
+    );
+    assert_eq!(
+        label("semapp/poisson+log-linear"),
+        "semapp-cnn31-poisson-ll"
+    );
+    assert_eq!(label("log-linear"), "log-linear");
+    for bad in [
+        "semapp2/mse",
+        "semapp2/poisson+uniform",
+        "semapp2/poisson+",
+        "lstm",
+    ] {
+        assert!(Method::parse(bad, 0.0).is_err(), "{bad}");
+    }
 }

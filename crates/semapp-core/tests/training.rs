@@ -6,10 +6,22 @@ mod common;
 use common::stripes;
 
 use burn::prelude::Device;
+use semapp_core::baselines::{LogLinearConfig, NetworkPrior, PriorKind, PRIOR_FLOOR};
 use semapp_core::crops::{sliding_windows, CropSampler, Symmetry};
+use semapp_core::dataset::Scene;
 use semapp_core::dataset::Target;
 use semapp_core::models::{ModelKind, ModelSpec};
-use semapp_core::train::{Predictor, Recipe, Silent, TargetScale, TrainConfig, Trainer};
+use semapp_core::train::{
+    Objective, Predictor, Recipe, Selection, Silent, TargetScale, TrainConfig, Trainer,
+};
+
+/// The largest absolute difference between two equally long grids.
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max)
+}
 
 /// burn's random generator is per process, not per device: runs in parallel
 /// test threads would draw from it in an arbitrary interleaving.
@@ -40,7 +52,21 @@ fn config(kind: ModelKind, preset: &str) -> TrainConfig {
         val_scenes: vec!["c".into()],
         seed: 9,
         dataset: String::new(),
+        objective: Objective::Paper,
+        selection: Selection::ValLoss,
+        val_stride: 8,
+        loglinear: LogLinearConfig::default(),
     }
+}
+
+/// The Poisson objective, correcting `prior`, best epoch by validation KL.
+fn poisson_config(kind: ModelKind, preset: &str, prior: Option<PriorKind>) -> TrainConfig {
+    let mut cfg = config(kind, preset);
+    cfg.objective = Objective::Poisson { prior };
+    cfg.target_scale = TargetScale::Mean;
+    cfg.selection = Selection::ValKl;
+    cfg.crops.min_mass = -1.0;
+    cfg
 }
 
 #[test]
@@ -116,12 +142,129 @@ fn trained_model_predicts_whole_maps() {
     // change the map.
     for batch in [1, 25, 100] {
         let (other, _) = p.predict_map(&test.semantics, &windows, batch).unwrap();
-        let diff = grids[0]
-            .data()
-            .iter()
-            .zip(other[0].data())
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let diff = max_abs_diff(grids[0].data(), other[0].data());
         assert!(diff < 1e-6, "batch {batch}: max diff {diff}");
+    }
+}
+
+/// An untrained correction (last layer zero) adds nothing: the whole-map
+/// prediction is the fitted prior's floored distribution exactly, for both
+/// priors and both network families, however the windows overlap.
+#[test]
+fn untrained_correction_reproduces_the_prior_exactly() {
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let train = [stripes("a", 0), stripes("b", 3)];
+    let refs: Vec<&Scene> = train.iter().collect();
+    let test = stripes("t", 1);
+    for prior in [PriorKind::ClassPrior, PriorKind::LogLinear] {
+        let fitted =
+            NetworkPrior::fit(prior, &refs, Target::Occupancy, &LogLinearConfig::default())
+                .unwrap();
+        let q = fitted.distribution(&test).unwrap();
+        let n = q.len() as f64;
+        for (kind, preset) in [(ModelKind::Semapp2, "tiny"), (ModelKind::Semapp, "cnn31")] {
+            let cfg = poisson_config(kind, preset, Some(prior));
+            let device = Device::flex();
+            let net = cfg.model.init(&device).unwrap().zero_head();
+            let mut p = Predictor::new(cfg.model.clone(), net, 16, device);
+            p.objective = cfg.objective;
+            p.target_scale = TargetScale::Mean;
+            p.priors = vec![fitted.clone()];
+            for stride in [4, 16] {
+                let windows = sliding_windows(32, 32, 16, stride).unwrap();
+                let (grids, _) = p.predict_scene(&test, &windows, 8).unwrap();
+                for (got, &want) in grids[0].data().iter().zip(q.data()) {
+                    let want = (1.0 - PRIOR_FLOOR) * want as f64 + PRIOR_FLOOR / n;
+                    assert!(
+                        (*got as f64 - want).abs() < 1e-6 * want.max(1e-3),
+                        "{prior} {kind} stride {stride}: {got} vs {want}"
+                    );
+                }
+            }
+            // Without the scene (and so its cell size), a prior cannot be placed.
+            let windows = sliding_windows(32, 32, 16, 4).unwrap();
+            assert!(p.predict_map(&test.semantics, &windows, 8).is_err());
+        }
+    }
+}
+
+/// Poisson training end to end: the prior is fitted from the training maps
+/// and saved, the best epoch is chosen by whole-map validation KL (recorded
+/// per epoch), and the predicted map sums to 1 whatever the batching.
+#[test]
+fn poisson_run_selects_by_validation_kl_and_predicts_scenes() {
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let mut cfg = poisson_config(ModelKind::Semapp2, "tiny", Some(PriorKind::LogLinear));
+    cfg.recipe.epochs = 2;
+    let state = Trainer::create(cfg, &dir, Device::flex())
+        .unwrap()
+        .run(&scenes, &Silent)
+        .unwrap();
+    let kls: Vec<f64> = state.history.iter().map(|r| r.val_kl.unwrap()).collect();
+    assert_eq!(kls.len(), 2);
+    // The prior itself is the first candidate: an epoch is kept only if it beats it.
+    let prior_kl = state.prior_val_kl.unwrap();
+    let best = kls.iter().cloned().fold(prior_kl, f64::min);
+    assert_eq!(state.best_val, best);
+    assert_eq!(state.best_epoch == 0, best == prior_kl);
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    assert!(
+        csv.starts_with("epoch,train_loss,val_loss,val_kl,"),
+        "{csv}"
+    );
+    assert!(dir.join("prior.json").is_file());
+    let p = Predictor::load(&dir, false, Device::flex()).unwrap();
+    assert_eq!(p.priors.len(), 1);
+    let test = stripes("t", 1);
+    let windows = sliding_windows(32, 32, 16, 4).unwrap();
+    let (grids, _) = p.predict_scene(&test, &windows, 8).unwrap();
+    assert!((grids[0].sum() - 1.0).abs() < 1e-4);
+    // Training moved the correction away from zero: the last weights' map
+    // is not the prior's (the best may be, when no epoch beat the prior).
+    let prior = p.priors[0].distribution(&test).unwrap();
+    let last = Predictor::load(&dir, true, Device::flex()).unwrap();
+    let (trained, _) = last.predict_scene(&test, &windows, 8).unwrap();
+    let moved = max_abs_diff(trained[0].data(), prior.data());
+    assert!(
+        moved > 1e-4,
+        "the trained map equals the prior (max diff {moved})"
+    );
+    for batch in [1, 25] {
+        let (other, _) = p.predict_scene(&test, &windows, batch).unwrap();
+        let diff = max_abs_diff(grids[0].data(), other[0].data());
+        assert!(diff < 1e-6, "batch {batch}: max diff {diff}");
+    }
+}
+
+#[test]
+fn configurations_that_cannot_train_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut bad = Vec::new();
+    let mut c = config(ModelKind::Semapp2, "tiny");
+    c.recipe.batch_size = 0;
+    bad.push(c);
+    let mut c = config(ModelKind::Semapp2, "tiny");
+    c.recipe.epochs = 0;
+    bad.push(c);
+    // Poisson needs mean-scaled targets; the paper's outputs cannot reach them.
+    let mut c = poisson_config(ModelKind::Semapp2, "tiny", None);
+    c.target_scale = TargetScale::Max;
+    bad.push(c);
+    let mut c = config(ModelKind::Semapp2, "tiny");
+    c.target_scale = TargetScale::Mean;
+    bad.push(c);
+    let mut c = poisson_config(ModelKind::Semapp2, "tiny", None);
+    c.model.targets = vec![Target::Speed];
+    bad.push(c);
+    for (i, c) in bad.into_iter().enumerate() {
+        let dir = tmp.path().join(format!("r{i}"));
+        assert!(
+            Trainer::create(c, &dir, Device::flex()).is_err(),
+            "case {i}"
+        );
+        assert!(!dir.exists(), "case {i} left a directory behind");
     }
 }

@@ -101,7 +101,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     );
     let report_dir = args.out.join("crossval");
     println!(
-        "2/3 cross-validate semapp2 (tiny ViT), semapp (CNN-31), uniform and class prior on {} test maps",
+        "2/3 cross-validate semapp2 (tiny ViT), semapp (CNN-31), uniform, class prior and log-linear on {} test maps",
         plan.folds.split(',').count()
     );
     let data = dataset.display().to_string();
@@ -113,7 +113,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         "--out",
         &out,
         "--models",
-        "semapp2,semapp,uniform,class-prior",
+        "semapp2,semapp,uniform,class-prior,log-linear",
         "--folds",
         plan.folds,
         "--val",

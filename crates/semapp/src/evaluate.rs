@@ -7,9 +7,10 @@ use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 
 use crate::learn::{list, BarObserver};
+use semapp_core::baselines::LogLinearConfig;
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::eval::crossval::{
-    run_crossval, CrossvalConfig, CrossvalObserver, GroundDistanceName, Method,
+    run_crossval, CrossvalConfig, CrossvalObserver, GroundDistanceName, GroupBy, Method,
 };
 use semapp_core::eval::report::{summary_table_header, MapResult};
 use semapp_core::models::{device_by_name, ModelKind};
@@ -42,7 +43,11 @@ pub struct AblationArgs {
 
 #[derive(Args, Clone)]
 #[command(
-    after_help = "Methods: semapp2[:preset], mae-semapp2[:preset], semapp[:preset], uniform, class-prior.\n\
+    after_help = "Methods: semapp2[:preset][/objective], mae-semapp2[:preset][/objective],\n\
+    semapp[:preset][/objective], uniform, class-prior, log-linear (multi-scale class context, fitted by\n\
+    maximum likelihood on the fold's training maps).\n\
+    Objectives: paper (default), poisson, poisson+class-prior, poisson+log-linear (see `semapp train --help`),\n\
+    e.g. semapp2/poisson+log-linear. Every report has an information-gain column: KL(class prior) - KL(method).\n\
     CPU-sized defaults as `semapp train` (12 epochs, 24 windows per map); --paper for the paper's sizes.\n\
     A killed run resumes from its finished (fold, method) pairs when started again with the same arguments.\n\n\
     Example:\n  semapp eval crossval --data data/sdd13 --models semapp2,mae-semapp2,semapp,uniform,class-prior \\\n    \
@@ -80,6 +85,21 @@ pub struct CrossvalArgs {
     /// Spatial EMD with Euclidean ground distance (default Manhattan, exact).
     #[arg(long)]
     pub euclidean: bool,
+    /// What a fold leaves out besides its test map: "map" (leave-one-map-out, the paper) or
+    /// "scene" (also every other view of the same place: coupa0-3, gates0-6, hyang2-4 are
+    /// videos of one place each, so "map" lets a model memorise a sibling of its test map).
+    #[arg(long, default_value = "map")]
+    pub group_by: GroupBy,
+    /// L2 penalty of the log-linear baseline (on standardised features).
+    #[arg(long, default_value_t = LogLinearConfig::default().l2)]
+    pub loglinear_l2: f64,
+    /// Radii (m) of the log-linear baseline's context features, comma-separated.
+    #[arg(long, default_value = "1,2,4,8,16")]
+    pub loglinear_radii: String,
+    /// The log-linear baseline corrects the class prior (its log-density as a fixed offset)
+    /// instead of starting from a uniform map.
+    #[arg(long)]
+    pub loglinear_on_class_prior: bool,
 }
 
 impl CrossvalObserver for BarObserver {
@@ -142,7 +162,7 @@ fn ablation(a: &AblationArgs) -> Result<()> {
                 c.models = list(&c.models)
                     .iter()
                     .map(|m| match m.as_str() {
-                        "uniform" | "class-prior" => m.clone(),
+                        "uniform" | "class-prior" | "log-linear" => m.clone(),
                         net => format!("{}:{v}", net.split(':').next().unwrap_or(net)),
                     })
                     .collect::<Vec<_>>()
@@ -178,6 +198,28 @@ fn ablation(a: &AblationArgs) -> Result<()> {
         path.display()
     );
     Ok(())
+}
+
+fn loglinear_config(a: &CrossvalArgs) -> Result<LogLinearConfig> {
+    let radii_m = list(&a.loglinear_radii)
+        .iter()
+        .map(|r| match r.parse::<f64>() {
+            Ok(v) if v > 0.0 && v.is_finite() => Ok(v),
+            _ => bail!("--loglinear-radii {r}: each radius must be a positive number of metres"),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if !(a.loglinear_l2 > 0.0 && a.loglinear_l2.is_finite()) {
+        bail!(
+            "--loglinear-l2 {}: must be positive (the features are collinear without it)",
+            a.loglinear_l2
+        );
+    }
+    Ok(LogLinearConfig {
+        radii_m,
+        l2: a.loglinear_l2,
+        on_class_prior: a.loglinear_on_class_prior,
+        ..LogLinearConfig::default()
+    })
 }
 
 pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::CrossvalReport> {
@@ -229,6 +271,9 @@ pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::Cr
             .unwrap_or_else(|_| a.data.clone())
             .display()
             .to_string(),
+        group_by: a.group_by,
+        selection: f.selection()?,
+        loglinear: loglinear_config(a)?,
     };
     let progress = BarObserver::new();
     Ok(run_crossval(&cfg, &scenes, &a.out, device, &progress)?)

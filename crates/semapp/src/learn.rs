@@ -9,6 +9,7 @@ use indicatif::ProgressBar;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
+use semapp_core::baselines::LogLinearConfig;
 use semapp_core::crops::{random_windows, sliding_windows, CropSampler, Symmetry};
 use semapp_core::dataset::{list_scenes, write_npy, Scene, Target};
 use semapp_core::export::{render_comparison, render_heatmap};
@@ -18,7 +19,8 @@ use semapp_core::metrics::{score, GroundDistance};
 use semapp_core::models::{device_by_name, ModelKind, ModelSpec};
 use semapp_core::semantics::ClassSet;
 use semapp_core::train::{
-    EpochRecord, Predictor, Recipe, TargetScale, TrainConfig, TrainObserver, Trainer,
+    EpochRecord, Objective, Predictor, Recipe, Selection, TargetScale, TrainConfig, TrainObserver,
+    Trainer,
 };
 
 #[derive(Args)]
@@ -63,6 +65,12 @@ pub struct TrainArgs {
     /// Continue a stopped run from its last finished epoch.
     #[arg(long, conflicts_with_all = ["data", "out"])]
     pub resume: Option<PathBuf>,
+    /// What the network learns: "paper" (MSE / BCE on [0, 1] outputs, the paper's), "poisson"
+    /// (a log-intensity head and a loss whose optimum is the KL optimum; targets scaled to mean 1
+    /// per map), or "poisson+class-prior" / "poisson+log-linear" (the network corrects that
+    /// baseline's log-intensity, fitted on the training maps; untrained, it is the baseline).
+    #[arg(long, default_value = "paper")]
+    pub objective: Objective,
     #[command(flatten)]
     pub flags: TrainingFlags,
 }
@@ -110,10 +118,16 @@ pub struct TrainingFlags {
     /// Stop after this many epochs without a better validation loss (CPU 5, --paper 15; 0: never).
     #[arg(long)]
     pub patience: Option<usize>,
-    /// Training targets: "max" (each map / its maximum), "sum" (sums to 1, the paper's ViT) or
-    /// "sqrt" (square root of max-scaled; predictions squared back: a Hellinger loss).
+    /// Training targets of the paper's objective: "max" (each map / its maximum), "sum" (sums
+    /// to 1, the paper's ViT) or "sqrt" (square root of max-scaled; predictions squared back: a
+    /// Hellinger loss). The Poisson objective always scales each map to mean 1.
     #[arg(long, default_value = "max")]
     pub target_scale: String,
+    /// Best epoch and early stopping by "loss" (validation loss on fixed windows) or "kl"
+    /// (KL of whole-map predictions of the validation maps, the score; distributions only).
+    /// In `eval crossval` it applies to the Poisson-objective networks; the paper's keep "loss".
+    #[arg(long, default_value = "loss")]
+    pub select_by: String,
     /// Seed of the split, crops, initialisation, shuffling and masks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -164,6 +178,14 @@ impl TrainingFlags {
 
     pub fn symmetries(&self) -> Result<Vec<Symmetry>> {
         Ok(Symmetry::parse_list(&self.symmetries)?)
+    }
+
+    pub fn selection(&self) -> Result<Selection> {
+        match self.select_by.as_str() {
+            "loss" => Ok(Selection::ValLoss),
+            "kl" => Ok(Selection::ValKl),
+            other => bail!("--select-by {other}: use loss or kl"),
+        }
     }
 
     pub fn target_scale(&self) -> Result<TargetScale> {
@@ -266,10 +288,12 @@ impl TrainObserver for BarObserver {
             b.finish_and_clear();
         }
         println!(
-            "epoch {:>3}  train {:.6}  val {:.6}{}  lr {:.2e}  {:.0} s",
+            "epoch {:>3}  train {:.6}  val {:.6}{}{}  lr {:.2e}  {:.0} s",
             r.epoch,
             r.train_loss,
             r.val_loss,
+            r.val_kl
+                .map_or(String::new(), |kl| format!("  val KL {kl:.4}")),
             if improved { " *" } else { "  " },
             r.lr,
             r.seconds
@@ -375,11 +399,22 @@ pub fn train(args: TrainArgs) -> Result<()> {
         args.flags.mask_ratio,
     )?;
     let recipe = args.flags.recipe(kind);
-    let target_scale = args.flags.target_scale()?;
+    let objective = args.objective;
+    let poisson = objective != Objective::Paper;
+    let target_scale = if poisson {
+        TargetScale::Mean
+    } else {
+        args.flags.target_scale()?
+    };
+    let mut crops = args.flags.sampler();
+    if poisson {
+        // Windows nobody crossed teach "nobody walks here".
+        crops.min_mass = -1.0;
+    }
     let config = TrainConfig {
         model: spec,
         recipe,
-        crops: args.flags.sampler(),
+        crops,
         symmetries: args.flags.symmetries()?,
         val_crops_per_scene: args.flags.val_crops,
         target_scale,
@@ -390,6 +425,10 @@ pub fn train(args: TrainArgs) -> Result<()> {
             .unwrap_or_else(|_| data.clone())
             .display()
             .to_string(),
+        objective,
+        selection: args.flags.selection()?,
+        val_stride: (args.flags.crop_size / 4).max(1),
+        loglinear: LogLinearConfig::default(),
     };
     println!(
         "{} ({}) on {}: train {:?}, validate {:?}{}",
@@ -470,7 +509,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     };
     let bar = crate::progress_bar(1, "predicting");
     let start = Instant::now();
-    let (grids, coverage) = predictor.predict_map(&scene.semantics, &windows, args.batch)?;
+    let (grids, coverage) = predictor.predict_scene(&scene, &windows, args.batch)?;
     bar.finish_and_clear();
     println!(
         "{}: {} windows of {size} cells in {:.2} s, coverage {:.1}%",

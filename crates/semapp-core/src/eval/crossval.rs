@@ -1,6 +1,9 @@
 //! Leave-one-map-out cross-validation: every method on the same folds, the
 //! same validation draws, the same crops and seeds; folds run one after
 //! another and a killed run resumes from the finished (fold, method) pairs.
+//! With [`GroupBy::Scene`] every fold still tests one map, but keeps the
+//! other views of the same place (SDD's coupa0-3, gates0-6, ...) out of
+//! training and validation: leave-one-scene-out.
 //!
 //! Layout of the output directory:
 //! ```text
@@ -22,7 +25,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::report::{CrossvalReport, MapResult, MetricRow};
-use super::{mean_speed_prior, uniform_walkable_prior, ClassPrior, EvalError};
+use crate::baselines::{
+    mean_speed_prior, uniform_walkable_prior, BaselineError, ClassPrior, LogLinear,
+    LogLinearConfig, PriorKind,
+};
 use crate::crops::{scene_seed, sliding_windows, CropSampler, Symmetry};
 use crate::dataset::{read_npy, write_npy, Scene, Target};
 use crate::export::{render_comparison, render_heatmap, render_semantics};
@@ -30,14 +36,14 @@ use crate::grid::Grid;
 use crate::metrics::{score, speed_errors, GroundDistance, MetricsError};
 use crate::models::{ModelKind, ModelSpec};
 use crate::train::{
-    read_json, write_json, Predictor, Recipe, TargetScale, TrainConfig, TrainError, TrainObserver,
-    Trainer,
+    read_json, write_json, Objective, Predictor, Recipe, RunState, Selection, TargetScale,
+    TrainConfig, TrainError, TrainObserver, Trainer,
 };
 
 #[derive(Debug, thiserror::Error)]
 pub enum CrossvalError {
     #[error(transparent)]
-    Eval(#[from] EvalError),
+    Baseline(#[from] BaselineError),
     #[error(transparent)]
     Train(#[from] TrainError),
     #[error(transparent)]
@@ -69,20 +75,33 @@ pub enum Method {
         kind: ModelKind,
         preset: String,
         mask_ratio: f64,
+        /// What it is trained against (the paper's loss by default).
+        #[serde(default)]
+        objective: Objective,
     },
     /// Uniform prior over walkable cells.
     Uniform,
     /// Per-class mean density from the training maps.
     ClassPrior,
+    /// The log-linear model of multi-scale class context (ridge regression for speed).
+    LogLinear,
 }
 
 impl Method {
-    /// `semapp2[:preset]`, `mae-semapp2[:preset]`, `semapp[:preset]`, `uniform`, `class-prior`.
+    /// `semapp2[:preset][/objective]`, `mae-semapp2[:preset][/objective]`,
+    /// `semapp[:preset][/objective]`, `uniform`, `class-prior`, `log-linear`.
+    /// Objectives: `paper` (the default), `poisson`, `poisson+class-prior`,
+    /// `poisson+log-linear` (see [`Objective`]).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self> {
+        let (spec, objective) = match spec.split_once('/') {
+            Some((s, o)) => (s, o.parse().map_err(CrossvalError::Setup)?),
+            None => (spec, Objective::Paper),
+        };
         let (name, preset) = spec.split_once(':').unwrap_or((spec, ""));
         match name {
             "uniform" => Ok(Method::Uniform),
             "class-prior" => Ok(Method::ClassPrior),
+            "log-linear" => Ok(Method::LogLinear),
             other => {
                 let kind = ModelKind::parse(other)?;
                 let preset = if preset.is_empty() {
@@ -103,6 +122,7 @@ impl Method {
                     } else {
                         0.0
                     },
+                    objective,
                 })
             }
         }
@@ -113,19 +133,33 @@ impl Method {
         match self {
             Method::Uniform => "uniform".into(),
             Method::ClassPrior => "class-prior".into(),
+            Method::LogLinear => "log-linear".into(),
             Method::Network {
                 kind,
                 preset,
                 mask_ratio,
-            } => match kind {
-                ModelKind::MaeSemapp2 => {
-                    format!(
-                        "{kind}-{preset}-m{:02}",
-                        (mask_ratio * 100.0).round() as u32
-                    )
+                objective,
+            } => {
+                let base = match kind {
+                    ModelKind::MaeSemapp2 => {
+                        format!(
+                            "{kind}-{preset}-m{:02}",
+                            (mask_ratio * 100.0).round() as u32
+                        )
+                    }
+                    _ => format!("{kind}-{preset}"),
+                };
+                match objective {
+                    Objective::Paper => base,
+                    Objective::Poisson { prior: None } => format!("{base}-poisson"),
+                    Objective::Poisson {
+                        prior: Some(PriorKind::ClassPrior),
+                    } => format!("{base}-poisson-cp"),
+                    Objective::Poisson {
+                        prior: Some(PriorKind::LogLinear),
+                    } => format!("{base}-poisson-ll"),
                 }
-                _ => format!("{kind}-{preset}"),
-            },
+            }
         }
     }
 }
@@ -152,6 +186,52 @@ pub struct CrossvalConfig {
     pub stride: usize,
     pub ground: GroundDistanceName,
     pub dataset: String,
+    /// Which maps a fold keeps out of training besides its test map.
+    #[serde(default)]
+    pub group_by: GroupBy,
+    /// The log-linear baseline's features and penalty (also the networks'
+    /// prior when they use it).
+    #[serde(default)]
+    pub loglinear: LogLinearConfig,
+    /// How networks trained with the Poisson objective pick their best
+    /// epoch (networks with the paper's objective follow the paper: by
+    /// validation loss).
+    #[serde(default)]
+    pub selection: Selection,
+}
+
+/// The unit a fold leaves out.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroupBy {
+    /// Only the test map (the paper's leave-one-map-out).
+    #[default]
+    Map,
+    /// The test map and every other map of the same scene ([`scene_of`]).
+    Scene,
+}
+
+impl std::str::FromStr for GroupBy {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "map" => Ok(GroupBy::Map),
+            "scene" => Ok(GroupBy::Scene),
+            other => Err(format!("unknown grouping \"{other}\": use map or scene")),
+        }
+    }
+}
+
+/// The place a map shows: its name without the trailing video number
+/// (`stanford_coupa3` and `stanford_coupa0` are both `stanford_coupa`;
+/// a name without digits is its own place).
+pub fn scene_of(map: &str) -> &str {
+    let stem = map.trim_end_matches(|c: char| c.is_ascii_digit());
+    if stem.is_empty() {
+        map
+    } else {
+        stem
+    }
 }
 
 /// Serializable ground distance.
@@ -193,6 +273,7 @@ pub fn fold_split(
     let mut pool: Vec<String> = scenes
         .iter()
         .filter(|s| s.meta.name != test)
+        .filter(|s| cfg.group_by == GroupBy::Map || scene_of(&s.meta.name) != scene_of(test))
         .filter(|s| s.target(cfg.target).is_some())
         .filter(|s| s.meta.width >= cfg.crop_size && s.meta.height >= cfg.crop_size)
         .map(|s| s.meta.name.clone())
@@ -285,12 +366,19 @@ pub fn run_crossval(
             let res_path = fold_dir.join(format!("{label}.json"));
             if res_path.exists() {
                 observer.on_task(fi, cfg.folds.len(), test_name, &label, true);
-                let r: MapResult = read_json(&res_path)?;
+                let mut r: MapResult = read_json(&res_path)?;
+                // Results written before learning curves were kept: the
+                // run's own state has them.
+                let state = fold_dir.join(&label).join("state.json");
+                if r.curve.is_empty() && state.exists() {
+                    r.curve = read_json::<RunState>(&state)?.history;
+                }
                 results.push(r);
                 continue;
             }
             observer.on_task(fi, cfg.folds.len(), test_name, &label, false);
             let start = Instant::now();
+            let mut curve = Vec::new();
             let prediction = match method {
                 Method::Uniform if cfg.target == Target::Speed => {
                     let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
@@ -301,10 +389,15 @@ pub fn run_crossval(
                     let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
                     ClassPrior::fit(&refs, cfg.target)?.predict(test)?
                 }
+                Method::LogLinear => {
+                    let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
+                    LogLinear::fit(&refs, cfg.target, &cfg.loglinear)?.predict(test)?
+                }
                 Method::Network {
                     kind,
                     preset,
                     mask_ratio,
+                    objective,
                 } => {
                     let run_dir = fold_dir.join(&label);
                     let spec = ModelSpec::new(
@@ -331,18 +424,37 @@ pub fn run_crossval(
                         val_scenes: val.clone(),
                         seed: cfg.seed,
                         dataset: cfg.dataset.clone(),
+                        objective: *objective,
+                        selection: match objective {
+                            Objective::Paper => Selection::ValLoss,
+                            Objective::Poisson { .. } => cfg.selection,
+                        },
+                        val_stride: cfg.stride,
+                        loglinear: cfg.loglinear.clone(),
+                    };
+                    let tc = match objective {
+                        Objective::Paper => tc,
+                        Objective::Poisson { .. } => TrainConfig {
+                            target_scale: TargetScale::Mean,
+                            // Windows nobody crossed teach "nobody walks here".
+                            crops: CropSampler {
+                                min_mass: -1.0,
+                                ..tc.crops
+                            },
+                            ..tc
+                        },
                     };
                     let trainer = if run_dir.join("config.json").exists() {
                         Trainer::open(&run_dir, device.clone())?
                     } else {
                         Trainer::create(tc, &run_dir, device.clone())?
                     };
-                    trainer.run(scenes, observer)?;
+                    curve = trainer.run(scenes, observer)?.history;
                     let predictor = Predictor::load(&run_dir, false, device.clone())?;
                     let size = cfg.crop_size;
                     let (w, h) = (test.meta.width.max(size), test.meta.height.max(size));
                     let windows = sliding_windows(w, h, size, cfg.stride)?;
-                    let (grids, _) = predictor.predict_map(&test.semantics, &windows, 32)?;
+                    let (grids, _) = predictor.predict_scene(test, &windows, 32)?;
                     grids
                         .into_iter()
                         .next()
@@ -380,6 +492,7 @@ pub fn run_crossval(
                 val: val.clone(),
                 metrics,
                 seconds: start.elapsed().as_secs_f64(),
+                curve,
             };
             write_json(&res_path, &r)?;
             observer.on_result(&r);

@@ -31,6 +31,13 @@ use super::crossval::CrossvalConfig;
 use super::stats::{summarize, wilcoxon_signed_rank, Summary};
 use crate::dataset::Target;
 use crate::metrics::{Scores, SpeedErrors};
+use crate::train::EpochRecord;
+
+/// KL(class prior) − KL(method) on the same test map, in nats: what a
+/// method knows beyond the semantic classes (higher is better; the class
+/// prior's own is 0). Filled in by [`CrossvalReport::build`] on the maps
+/// where the class prior ran.
+pub const INFO_GAIN: &str = "info_gain";
 
 /// The metrics reported for a target: (key in JSON, column title).
 pub fn metric_columns(target: Target) -> &'static [(&'static str, &'static str)] {
@@ -40,6 +47,7 @@ pub fn metric_columns(target: Target) -> &'static [(&'static str, &'static str)]
             ("reverse_kl", "KL(Q‖P)"),
             ("paper_emd", "paper EMD"),
             ("spatial_emd_m", "spatial EMD (m)"),
+            (INFO_GAIN, "info gain (nats)"),
         ]
     } else {
         &[
@@ -124,6 +132,9 @@ pub struct MapResult {
     pub val: Vec<String>,
     pub metrics: MetricRow,
     pub seconds: f64,
+    /// A network's training history, epoch by epoch (its learning curve).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub curve: Vec<EpochRecord>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -196,7 +207,19 @@ pub struct CrossvalReport {
 }
 
 impl CrossvalReport {
-    pub fn build(config: &CrossvalConfig, per_map: Vec<MapResult>) -> Self {
+    pub fn build(config: &CrossvalConfig, mut per_map: Vec<MapResult>) -> Self {
+        if config.target.is_distribution() {
+            let prior: BTreeMap<String, f64> = per_map
+                .iter()
+                .filter(|r| r.method == "class-prior")
+                .filter_map(|r| Some((r.test.clone(), r.metrics.get("kl")?)))
+                .collect();
+            for r in &mut per_map {
+                if let (Some(p), Some(kl)) = (prior.get(&r.test), r.metrics.get("kl")) {
+                    r.metrics.values.insert(INFO_GAIN.to_string(), p - kl);
+                }
+            }
+        }
         let columns = metric_columns(config.target);
         let (first, second) = paired_metrics(config.target);
         let methods: Vec<String> = config.methods.iter().map(|m| m.label()).collect();
@@ -260,6 +283,78 @@ impl CrossvalReport {
         }
     }
 
+    /// Learning curves of the networks: per epoch, the mean over folds of
+    /// the training loss, the validation loss and (when selected by it) the
+    /// validation KL, the folds that reached the epoch and their mean
+    /// cumulative training time. Empty when no network ran.
+    pub fn curves_markdown(&self) -> String {
+        let mut md = String::new();
+        let mut methods: Vec<&str> = Vec::new();
+        for r in self.per_map.iter().filter(|r| !r.curve.is_empty()) {
+            if !methods.contains(&r.method.as_str()) {
+                methods.push(&r.method);
+            }
+        }
+        for m in methods {
+            let runs: Vec<&MapResult> = self
+                .per_map
+                .iter()
+                .filter(|r| r.method == m && !r.curve.is_empty())
+                .collect();
+            let epochs = runs.iter().map(|r| r.curve.len()).max().unwrap_or(0);
+            md.push_str(&format!(
+                "\n## Learning curve: {m} (mean over the folds that reached each epoch)\n\n\
+                 | epoch | folds | train loss | val loss | val KL | minutes |\n\
+                 | --- | --- | --- | --- | --- | --- |\n"
+            ));
+            for e in 0..epochs {
+                let at: Vec<&EpochRecord> = runs.iter().filter_map(|r| r.curve.get(e)).collect();
+                let n = at.len() as f64;
+                let mean =
+                    |f: &dyn Fn(&EpochRecord) -> f64| at.iter().map(|r| f(r)).sum::<f64>() / n;
+                let kls: Vec<f64> = at.iter().filter_map(|r| r.val_kl).collect();
+                let kl = if kls.is_empty() {
+                    "-".to_string()
+                } else {
+                    format!("{:.4}", kls.iter().sum::<f64>() / kls.len() as f64)
+                };
+                let minutes = runs
+                    .iter()
+                    .filter(|r| r.curve.len() > e)
+                    .map(|r| r.curve[..=e].iter().map(|x| x.seconds).sum::<f64>() / 60.0)
+                    .sum::<f64>()
+                    / n;
+                md.push_str(&format!(
+                    "| {} | {} | {:.4} | {:.4} | {kl} | {minutes:.1} |\n",
+                    e + 1,
+                    at.len(),
+                    mean(&|r| r.train_loss),
+                    mean(&|r| r.val_loss),
+                ));
+            }
+            let best: Vec<String> = runs
+                .iter()
+                .map(|r| {
+                    let sel = |x: &EpochRecord| x.val_kl.unwrap_or(x.val_loss);
+                    let (i, _) =
+                        r.curve
+                            .iter()
+                            .enumerate()
+                            .fold((0, f64::INFINITY), |b, (i, x)| {
+                                if sel(x) < b.1 {
+                                    (i, sel(x))
+                                } else {
+                                    b
+                                }
+                            });
+                    (i + 1).to_string()
+                })
+                .collect();
+            md.push_str(&format!("\nBest epoch per fold: {}\n", best.join(", ")));
+        }
+        md
+    }
+
     /// The paper's layout: method x KL / reverse KL / EMD (or the speed
     /// errors), then per-map tables.
     pub fn to_markdown(&self) -> String {
@@ -267,7 +362,9 @@ impl CrossvalReport {
         let columns = metric_columns(target);
         let explain = if target.is_distribution() {
             format!(
-                "Lower is better. Paper EMD: the paper's 8-bit value histogram distance (ignores \
+                "Lower is better, except the information gain: KL(class prior) − KL(method) on \
+                 the same map, what a method knows beyond the classes (higher is better, > 0 beats \
+                 the class prior). Paper EMD: the paper's 8-bit value histogram distance (ignores \
                  where the mass is); spatial EMD: earth mover's distance in metres ({:?} ground \
                  distance).",
                 self.config.ground
@@ -319,6 +416,7 @@ impl CrossvalReport {
             ));
         }
         let methods: Vec<&str> = self.summary.iter().map(|s| s.method.as_str()).collect();
+        md.push_str(&self.curves_markdown());
         for (key, title) in columns {
             md.push_str(&format!("\n## Per map: {title}\n\n| test map |"));
             for m in &methods {

@@ -9,6 +9,7 @@
 //! dense block. Head: 1x1 conv to two channels per target and a softmax over
 //! each pair, whose "occupied" channel is the prediction.
 
+use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, PaddingConfig2d};
@@ -270,6 +271,32 @@ impl DenseNet {
             (all, new) = block.forward(Tensor::cat(vec![up, skip], 1));
         }
         self.head.forward(all)
+    }
+
+    /// The logit of "occupied" against "free" per target, `[B, out, H, W]`
+    /// (what the softmax of [`DenseNet::forward`] turns into a
+    /// probability): a log-intensity head for the Poisson objective.
+    pub fn log_intensity(&self, x: Tensor<4>) -> Tensor<4> {
+        let logits = self.logits(x);
+        let [b, _, h, w] = logits.dims();
+        let pairs = logits.reshape([b, self.out_channels, 2, h, w]);
+        let occupied = pairs.clone().narrow(2, 0, 1);
+        let free = pairs.narrow(2, 1, 1);
+        (occupied - free).reshape([b, self.out_channels, h, w])
+    }
+
+    /// The same network with its 1x1 head set to zero (log-intensity 0
+    /// everywhere until trained).
+    pub fn zero_head(mut self) -> Self {
+        // A new value loses the autodiff leaf flag; the parameter keeps it.
+        let zero = |p: Param<Tensor<1>>| p.map(|t| t.zeros_like()).set_require_grad(true);
+        self.head.weight = self
+            .head
+            .weight
+            .map(|t| t.zeros_like())
+            .set_require_grad(true);
+        self.head.bias = self.head.bias.map(zero);
+        self
     }
 
     /// Per-pixel probability of "occupied" for each target, `[B, out, H, W]`.

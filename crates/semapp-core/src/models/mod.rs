@@ -231,6 +231,24 @@ impl Network {
         }
     }
 
+    /// The unbounded output before the paper's activation, `[B, targets, S,
+    /// S]`: a log-intensity (see `train::Objective::Poisson`).
+    pub fn log_intensity(&self, x: Tensor<4>, mask: Option<&PatchMask>) -> Tensor<4> {
+        match self {
+            Network::Vit(v) => v.log_intensity(x, mask),
+            Network::DenseNet(d) => d.log_intensity(x),
+        }
+    }
+
+    /// The network with its last layer zeroed: an untrained network then
+    /// adds nothing to the prior it corrects.
+    pub fn zero_head(self) -> Self {
+        match self {
+            Network::Vit(v) => Network::Vit(v.zero_head()),
+            Network::DenseNet(d) => Network::DenseNet(d.zero_head()),
+        }
+    }
+
     /// Writes the weights (burnpack format).
     pub fn save(&self, path: &Path) -> Result<(), ModelsError> {
         let mut store = BurnpackStore::from_file(path).overwrite(true);

@@ -467,6 +467,27 @@ impl Vit {
         sigmoid(self.unpatchify(self.decode(latent, mask)))
     }
 
+    /// The sigmoid's argument of [`Vit::forward`], `[B, out, H, W]`: a
+    /// log-intensity head for the Poisson objective.
+    pub fn log_intensity(&self, x: Tensor<4>, mask: Option<&PatchMask>) -> Tensor<4> {
+        let latent = self.encode(x, mask);
+        self.unpatchify(self.decode(latent, mask))
+    }
+
+    /// The same network with its last layer (the decoder's prediction head)
+    /// set to zero: its log-intensity is 0 everywhere until trained.
+    pub fn zero_head(mut self) -> Self {
+        // A new value loses the autodiff leaf flag; the parameter keeps it.
+        let zero = |p: Param<Tensor<1>>| p.map(|t| t.zeros_like()).set_require_grad(true);
+        self.decoder_pred.weight = self
+            .decoder_pred
+            .weight
+            .map(|t| t.zeros_like())
+            .set_require_grad(true);
+        self.decoder_pred.bias = self.decoder_pred.bias.map(zero);
+        self
+    }
+
     pub fn num_patches(&self) -> usize {
         self.grid * self.grid
     }

@@ -1,0 +1,640 @@
+//! The log-linear model of context: a non-neural contender that knows more
+//! than the class fractions of a cell. Each cell is described by its class
+//! fractions and by the same fractions averaged over squares of several
+//! radii around it (how much road, grass or entrance lies within 1, 2, 4,
+//! 8, 16 m), and the model is
+//!
+//! ```text
+//! q_i = exp(θ · x_i) / Σ_j exp(θ · x_j)        (over one map's cells)
+//! ```
+//!
+//! fitted by maximum likelihood on the training maps: it minimises
+//! `Σ_maps KL(P_m ‖ Q_m) / maps + λ/2 ‖θ‖²`, the score itself, by Newton's
+//! method (the objective is convex). Features are standardised over the
+//! training cells, so λ weighs every feature alike, and a test map's
+//! features are clipped to the range seen in training: a linear predictor
+//! extrapolated to a mix of classes no training map showed puts all the
+//! mass on a few cells. The multinomial
+//! likelihood per map is the Poisson likelihood with a free intercept per
+//! map, so the model has no intercept of its own.
+//!
+//! With `on_class_prior`, the class prior's log-density is a fixed offset,
+//! `q_i ∝ q_class(i) exp(θ · x_i)`: the features then only correct the
+//! class prior, and the penalty shrinks the model towards it rather than
+//! towards the uniform distribution.
+//!
+//! For speed (not a distribution) the same features feed a ridge
+//! regression of the speed on the cells where someone passed, with an
+//! unpenalised intercept, each map weighing alike.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::{BaselineError, ClassPrior, PRIOR_FLOOR};
+use crate::dataset::{Scene, Target};
+use crate::grid::{Grid, Layers};
+
+/// How the log-linear model is built and fitted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogLinearConfig {
+    /// Radii (m) of the squares whose mean class fractions are features,
+    /// besides each cell's own fractions.
+    pub radii_m: Vec<f64>,
+    /// L2 penalty on the standardised weights.
+    pub l2: f64,
+    /// Newton iterations at most.
+    pub max_iter: usize,
+    /// Correct the class prior (fitted on the same maps) instead of a uniform start.
+    #[serde(default)]
+    pub on_class_prior: bool,
+}
+
+impl Default for LogLinearConfig {
+    fn default() -> Self {
+        Self {
+            radii_m: vec![1.0, 2.0, 4.0, 8.0, 16.0],
+            l2: 1.0,
+            max_iter: 50,
+            on_class_prior: false,
+        }
+    }
+}
+
+/// A fitted log-linear model (distributions) or ridge regression (speed).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogLinear {
+    pub target: Target,
+    pub config: LogLinearConfig,
+    /// Per feature: mean and standard deviation over the training cells.
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+    /// Per feature: the standardised range over the training cells.
+    pub lo: Vec<f64>,
+    pub hi: Vec<f64>,
+    /// Weights of the standardised features.
+    pub weights: Vec<f64>,
+    /// Intercept (speed only; 0 for distributions).
+    pub intercept: f64,
+    /// The class prior the model corrects (`on_class_prior`, distributions only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base: Option<ClassPrior>,
+    /// Newton iterations used, and the final objective.
+    pub iterations: usize,
+    pub objective: f64,
+}
+
+/// The features of every cell: `[cells, F]` row-major, `F = C * (1 + radii)`.
+pub fn features(semantics: &Layers, cell_m: f64, radii_m: &[f64]) -> (Vec<f32>, usize) {
+    let (c, w, h) = (semantics.channels(), semantics.width(), semantics.height());
+    let nf = c * (1 + radii_m.len());
+    let n = w * h;
+    let mut x = vec![0f32; n * nf];
+    let mut sat = vec![0f64; (w + 1) * (h + 1)];
+    for ch in 0..c {
+        let plane = semantics.channel(ch);
+        for (i, &v) in plane.iter().enumerate() {
+            x[i * nf + ch] = v;
+        }
+        // Summed-area table of this channel: O(1) box means.
+        for r in 0..h {
+            let mut row = 0f64;
+            for k in 0..w {
+                row += plane[r * w + k] as f64;
+                sat[(r + 1) * (w + 1) + k + 1] = sat[r * (w + 1) + k + 1] + row;
+            }
+        }
+        for (ri, &rm) in radii_m.iter().enumerate() {
+            let rad = ((rm / cell_m).round() as usize).max(1);
+            let f = c + ri * c + ch;
+            for r in 0..h {
+                let (r0, r1) = (r.saturating_sub(rad), (r + rad + 1).min(h));
+                for k in 0..w {
+                    let (k0, k1) = (k.saturating_sub(rad), (k + rad + 1).min(w));
+                    let s =
+                        sat[r1 * (w + 1) + k1] - sat[r0 * (w + 1) + k1] - sat[r1 * (w + 1) + k0]
+                            + sat[r0 * (w + 1) + k0];
+                    // The mean over the part of the square inside the map.
+                    x[(r * w + k) * nf + f] = (s / ((r1 - r0) * (k1 - k0)) as f64) as f32;
+                }
+            }
+        }
+    }
+    (x, nf)
+}
+
+/// One training map: standardised features and its target.
+struct MapData {
+    x: Vec<f64>,
+    /// Distribution (sums to 1) or speeds, per cell.
+    y: Vec<f64>,
+    /// Speed only: cells where someone passed.
+    keep: Vec<bool>,
+    /// A fixed log-density added to `θ · x` (the class prior's, or 0).
+    offset: Vec<f64>,
+}
+
+/// `ln q` of the class prior, floored as [`PRIOR_FLOOR`] says (0 without one).
+fn base_offset(base: Option<&ClassPrior>, scene: &Scene) -> Result<Vec<f64>, BaselineError> {
+    let n = scene.meta.width * scene.meta.height;
+    match base {
+        None => Ok(vec![0.0; n]),
+        Some(cp) => Ok(cp
+            .predict(scene)?
+            .data()
+            .iter()
+            .map(|&q| ((1.0 - PRIOR_FLOOR) * q as f64 + PRIOR_FLOOR / n as f64).ln())
+            .collect()),
+    }
+}
+
+impl LogLinear {
+    pub fn fit(
+        train: &[&Scene],
+        target: Target,
+        config: &LogLinearConfig,
+    ) -> Result<Self, BaselineError> {
+        let raw: Vec<(&Scene, &Grid)> = train
+            .iter()
+            .filter_map(|s| s.target(target).map(|g| (*s, g)))
+            .filter(|(_, g)| g.sum() > 0.0)
+            .collect();
+        let Some((first, _)) = raw.first() else {
+            return Err(BaselineError::NoTrainingTruth(target));
+        };
+        let set = &first.meta.class_set;
+        for (s, _) in &raw {
+            if s.meta.class_set.channels != set.channels {
+                return Err(BaselineError::ClassSetMismatch(
+                    set.name.clone(),
+                    s.meta.class_set.name.clone(),
+                ));
+            }
+        }
+        let feats: Vec<(Vec<f32>, usize)> = raw
+            .par_iter()
+            .map(|(s, _)| features(&s.semantics, s.meta.cell_m, &config.radii_m))
+            .collect();
+        let nf = feats[0].1;
+        // Standardise over all training cells.
+        let (mut sum, mut sq, mut n) = (vec![0f64; nf], vec![0f64; nf], 0usize);
+        for (x, _) in &feats {
+            for row in x.chunks(nf) {
+                for (j, &v) in row.iter().enumerate() {
+                    sum[j] += v as f64;
+                    sq[j] += v as f64 * v as f64;
+                }
+            }
+            n += x.len() / nf;
+        }
+        let mean: Vec<f64> = sum.iter().map(|s| s / n as f64).collect();
+        let std: Vec<f64> = sq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| {
+                let v = (q / n as f64 - m * m).max(0.0).sqrt();
+                if v > 1e-9 {
+                    v
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let (mut lo, mut hi) = (vec![f64::INFINITY; nf], vec![f64::NEG_INFINITY; nf]);
+        for (x, _) in &feats {
+            for row in x.chunks(nf) {
+                for (j, &v) in row.iter().enumerate() {
+                    let z = (v as f64 - mean[j]) / std[j];
+                    lo[j] = lo[j].min(z);
+                    hi[j] = hi[j].max(z);
+                }
+            }
+        }
+        let base = if config.on_class_prior && target.is_distribution() {
+            Some(ClassPrior::fit(train, target)?)
+        } else {
+            None
+        };
+        let offsets = raw
+            .iter()
+            .map(|(s, _)| base_offset(base.as_ref(), s))
+            .collect::<Result<Vec<_>, _>>()?;
+        let maps: Vec<MapData> = raw
+            .iter()
+            .zip(feats)
+            .zip(offsets)
+            .map(|(((_, g), (x, _)), offset)| {
+                let x = standardise(&x, nf, &mean, &std);
+                let (y, keep) = if target.is_distribution() {
+                    let total = g.sum();
+                    (
+                        g.data().iter().map(|&v| v as f64 / total).collect(),
+                        vec![true; g.len()],
+                    )
+                } else {
+                    (
+                        g.data().iter().map(|&v| v as f64).collect(),
+                        g.data().iter().map(|&v| v > 0.0).collect(),
+                    )
+                };
+                MapData { x, y, keep, offset }
+            })
+            .collect();
+        let (weights, intercept, iterations, objective) = if target.is_distribution() {
+            fit_multinomial(&maps, nf, config)
+        } else {
+            fit_ridge(&maps, nf, config.l2)?
+        };
+        Ok(Self {
+            target,
+            config: config.clone(),
+            mean,
+            std,
+            lo,
+            hi,
+            weights,
+            intercept,
+            base,
+            iterations,
+            objective,
+        })
+    }
+
+    /// `θ · x` per cell of `scene` (plus the intercept and the base's offset).
+    fn linear(&self, scene: &Scene) -> Result<Vec<f64>, BaselineError> {
+        let offset = base_offset(self.base.as_ref(), scene)?;
+        let (x, nf) = features(&scene.semantics, scene.meta.cell_m, &self.config.radii_m);
+        let x = standardise(&x, nf, &self.mean, &self.std);
+        Ok(x.chunks(nf)
+            .map(|row| {
+                let clipped = row
+                    .iter()
+                    .zip(self.lo.iter().zip(&self.hi))
+                    .map(|(v, (lo, hi))| v.clamp(*lo, *hi));
+                self.intercept + clipped.zip(&self.weights).map(|(x, w)| x * w).sum::<f64>()
+            })
+            .zip(offset)
+            .map(|(z, o)| z + o)
+            .collect())
+    }
+
+    /// The prediction: a distribution summing to 1, or speeds in m/s (never negative).
+    pub fn predict(&self, scene: &Scene) -> Result<Grid, BaselineError> {
+        let z = self.linear(scene)?;
+        let values: Vec<f32> = if self.target.is_distribution() {
+            softmax(&z).into_iter().map(|v| v as f32).collect()
+        } else {
+            z.into_iter().map(|v| v.max(0.0) as f32).collect()
+        };
+        Grid::from_vec(scene.meta.width, scene.meta.height, values)
+            .ok_or_else(|| BaselineError::EmptyPrior(scene.meta.name.clone()))
+    }
+}
+
+fn standardise(x: &[f32], nf: usize, mean: &[f64], std: &[f64]) -> Vec<f64> {
+    x.chunks(nf)
+        .flat_map(|row| {
+            row.iter()
+                .zip(mean.iter().zip(std))
+                .map(|(&v, (m, s))| (v as f64 - m) / s)
+        })
+        .collect()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// A numerically safe softmax.
+pub(crate) fn softmax(z: &[f64]) -> Vec<f64> {
+    let m = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let e: Vec<f64> = z.iter().map(|v| (v - m).exp()).collect();
+    let s: f64 = e.iter().sum();
+    e.into_iter().map(|v| v / s).collect()
+}
+
+/// One map's cross-entropy `-Σ p ln q` (= KL + the entropy of P), its
+/// gradient and (optionally) its Hessian, for weights `theta`.
+fn map_terms(m: &MapData, nf: usize, theta: &[f64], hessian: bool) -> (f64, Vec<f64>, Vec<f64>) {
+    let z: Vec<f64> =
+        m.x.chunks(nf)
+            .zip(&m.offset)
+            .map(|(row, o)| o + dot(row, theta))
+            .collect();
+    let zmax = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let lse = zmax + z.iter().map(|v| (v - zmax).exp()).sum::<f64>().ln();
+    let mut loss = 0.0;
+    let mut g = vec![0f64; nf];
+    let mut xq = vec![0f64; nf];
+    let mut h = if hessian {
+        vec![0f64; nf * nf]
+    } else {
+        Vec::new()
+    };
+    for ((row, &zi), &p) in m.x.chunks(nf).zip(&z).zip(&m.y) {
+        let q = (zi - lse).exp();
+        loss -= p * (zi - lse);
+        let d = q - p;
+        for j in 0..nf {
+            g[j] += d * row[j];
+            xq[j] += q * row[j];
+        }
+        if hessian {
+            for a in 0..nf {
+                let qa = q * row[a];
+                let ha = &mut h[a * nf..a * nf + a + 1];
+                for (hb, &xb) in ha.iter_mut().zip(&row[..=a]) {
+                    *hb += qa * xb;
+                }
+            }
+        }
+    }
+    if hessian {
+        for a in 0..nf {
+            for b in 0..=a {
+                h[a * nf + b] -= xq[a] * xq[b];
+            }
+        }
+    }
+    (loss, g, h)
+}
+
+/// Newton's method with backtracking on the mean cross-entropy over maps
+/// plus the L2 penalty. Returns (weights, intercept 0, iterations, objective).
+fn fit_multinomial(
+    maps: &[MapData],
+    nf: usize,
+    config: &LogLinearConfig,
+) -> (Vec<f64>, f64, usize, f64) {
+    let wm = 1.0 / maps.len() as f64;
+    let lambda = config.l2;
+    let objective = |theta: &[f64]| {
+        let l: f64 = maps
+            .par_iter()
+            .map(|m| map_terms(m, nf, theta, false).0)
+            .sum();
+        l * wm + 0.5 * lambda * dot(theta, theta)
+    };
+    let mut theta = vec![0f64; nf];
+    let mut current = objective(&theta);
+    let mut iterations = 0;
+    for it in 0..config.max_iter {
+        iterations = it + 1;
+        let parts: Vec<(f64, Vec<f64>, Vec<f64>)> = maps
+            .par_iter()
+            .map(|m| map_terms(m, nf, &theta, true))
+            .collect();
+        let mut g: Vec<f64> = theta.iter().map(|t| lambda * t).collect();
+        let mut h = vec![0f64; nf * nf];
+        for (_, gm, hm) in &parts {
+            for j in 0..nf {
+                g[j] += wm * gm[j];
+            }
+            for (a, b) in h.iter_mut().zip(hm) {
+                *a += wm * b;
+            }
+        }
+        for a in 0..nf {
+            h[a * nf + a] += lambda;
+            for b in 0..a {
+                h[b * nf + a] = h[a * nf + b];
+            }
+        }
+        let Some(step) = cholesky_solve(&h, &g, nf) else {
+            break;
+        };
+        // The Newton decrement: half of it estimates the distance to the optimum.
+        let decrement = dot(&g, &step);
+        if decrement < 1e-12 {
+            break;
+        }
+        let mut t = 1.0;
+        loop {
+            let cand: Vec<f64> = theta.iter().zip(&step).map(|(a, d)| a - t * d).collect();
+            let value = objective(&cand);
+            if value <= current - 0.25 * t * decrement || t < 1e-8 {
+                if value < current {
+                    theta = cand;
+                    current = value;
+                }
+                break;
+            }
+            t *= 0.5;
+        }
+        if t < 1e-8 {
+            break;
+        }
+    }
+    (theta, 0.0, iterations, current)
+}
+
+/// Ridge regression of speed with an unpenalised intercept, each map's
+/// passed cells weighing `1 / maps` in all.
+fn fit_ridge(
+    maps: &[MapData],
+    nf: usize,
+    lambda: f64,
+) -> Result<(Vec<f64>, f64, usize, f64), BaselineError> {
+    let k = nf + 1; // the last column is the intercept
+    let mut a = vec![0f64; k * k];
+    let mut b = vec![0f64; k];
+    let mut used = 0usize;
+    for m in maps {
+        let n = m.keep.iter().filter(|&&v| v).count();
+        if n == 0 {
+            continue;
+        }
+        used += 1;
+        let w = 1.0 / n as f64;
+        for ((row, &y), _) in m.x.chunks(nf).zip(&m.y).zip(&m.keep).filter(|(_, &k)| k) {
+            for i in 0..k {
+                let xi = if i < nf { row[i] } else { 1.0 };
+                b[i] += w * xi * y;
+                for j in 0..=i {
+                    let xj = if j < nf { row[j] } else { 1.0 };
+                    a[i * k + j] += w * xi * xj;
+                }
+            }
+        }
+    }
+    if used == 0 {
+        return Err(BaselineError::NoTrainingTruth(Target::Speed));
+    }
+    for v in a.iter_mut().chain(b.iter_mut()) {
+        *v /= used as f64;
+    }
+    for i in 0..k {
+        if i < nf {
+            a[i * k + i] += lambda;
+        }
+        for j in 0..i {
+            a[j * k + i] = a[i * k + j];
+        }
+    }
+    let sol = cholesky_solve(&a, &b, k).ok_or(BaselineError::NoTrainingTruth(Target::Speed))?;
+    Ok((sol[..nf].to_vec(), sol[nf], 1, 0.0))
+}
+
+/// Solves `A x = b` for a symmetric positive definite `A` (`n x n`,
+/// row-major). A dense solve of at most a few hundred unknowns, once per
+/// Newton step: not worth a linear-algebra dependency.
+pub(crate) fn cholesky_solve(a: &[f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
+    let mut l = vec![0f64; n * n];
+    for i in 0..n {
+        for j in 0..=i {
+            let s: f64 = (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum();
+            if i == j {
+                let d = a[i * n + i] - s;
+                if d <= 0.0 || !d.is_finite() {
+                    return None;
+                }
+                l[i * n + i] = d.sqrt();
+            } else {
+                l[i * n + j] = (a[i * n + j] - s) / l[j * n + j];
+            }
+        }
+    }
+    let mut y = vec![0f64; n];
+    for i in 0..n {
+        let s: f64 = (0..i).map(|k| l[i * n + k] * y[k]).sum();
+        y[i] = (b[i] - s) / l[i * n + i];
+    }
+    let mut x = vec![0f64; n];
+    for i in (0..n).rev() {
+        let s: f64 = (i + 1..n).map(|k| l[k * n + i] * x[k]).sum();
+        x[i] = (y[i] - s) / l[i * n + i];
+    }
+    Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene(name: &str, sem: Layers, gt: Grid, target: Target) -> Scene {
+        let mut s = super::super::tests::ynet5_scene(name, 0.4, sem);
+        match target {
+            Target::Speed => s.speed = Some(gt),
+            _ => s.occupancy = Some(gt),
+        }
+        s
+    }
+
+    #[test]
+    fn box_features_by_hand() {
+        // One channel on a 3x1 strip: [1, 0, 0]; radius 0.4 m = 1 cell.
+        let sem = Layers::from_vec(1, 3, 1, vec![1.0, 0.0, 0.0]).unwrap();
+        let (x, nf) = features(&sem, 0.4, &[0.4]);
+        assert_eq!(nf, 2);
+        // Cell 0 averages cells 0-1, cell 1 cells 0-2, cell 2 cells 1-2.
+        let means: Vec<f32> = x.chunks(2).map(|r| r[1]).collect();
+        assert_eq!(means, vec![0.5, 1.0 / 3.0, 0.0]);
+        assert_eq!(x[0], 1.0);
+    }
+
+    #[test]
+    fn cholesky_solves_a_known_system() {
+        let a = [4.0, 2.0, 2.0, 3.0];
+        let x = cholesky_solve(&a, &[2.0, 1.0], 2).unwrap();
+        assert!((x[0] - 0.5).abs() < 1e-12 && x[1].abs() < 1e-12);
+        assert!(cholesky_solve(&[1.0, 2.0, 2.0, 1.0], &[1.0, 1.0], 2).is_none());
+    }
+
+    /// Density grows with distance from the road in a way no per-class
+    /// constant can express: pavement next to road is avoided, pavement far
+    /// from it is busy. The log-linear model must beat the class prior
+    /// clearly, on a test map it never saw laid out differently.
+    #[test]
+    fn context_beats_the_class_prior() {
+        let make = |name: &str, road_col: usize| {
+            let (w, h) = (40, 10);
+            let mut sem = Layers::zeros(5, w, h);
+            let mut gt = Grid::zeros(w, h);
+            for r in 0..h {
+                for c in 0..w {
+                    let d = (c as i64 - road_col as i64).unsigned_abs() as usize;
+                    if d < 2 {
+                        sem.channel_mut(1)[r * w + c] = 1.0; // road
+                    } else {
+                        sem.channel_mut(0)[r * w + c] = 1.0; // pavement
+                        gt.set(c, r, if d > 12 { 1.0 } else { 0.05 });
+                    }
+                }
+            }
+            gt.normalize_sum();
+            scene(name, sem, gt, Target::Occupancy)
+        };
+        let train = [make("a", 10), make("b", 25), make("c", 5)];
+        let refs: Vec<&Scene> = train.iter().collect();
+        let ll = LogLinear::fit(&refs, Target::Occupancy, &LogLinearConfig::default()).unwrap();
+        let cp = super::super::ClassPrior::fit(&refs, Target::Occupancy).unwrap();
+        let test = make("t", 30);
+        let truth = test.occupancy.as_ref().unwrap();
+        let kl = |q: &Grid| {
+            crate::metrics::kl_divergence(truth.data(), q.data(), 40, 10, 1e-12).unwrap()
+        };
+        let (kl_ll, kl_cp) = (
+            kl(&ll.predict(&test).unwrap()),
+            kl(&cp.predict(&test).unwrap()),
+        );
+        assert!((ll.predict(&test).unwrap().sum() - 1.0).abs() < 1e-5);
+        assert!(
+            kl_ll < 0.5 * kl_cp,
+            "log-linear {kl_ll} vs class prior {kl_cp}"
+        );
+    }
+
+    /// Pavement fading into terrain from left to right, and a ground truth
+    /// `law(f)` of the pavement fraction `f` of each cell.
+    fn ramp(w: usize, h: usize, law: impl Fn(usize, f32) -> f32) -> (Layers, Grid) {
+        let mut sem = Layers::zeros(5, w, h);
+        let mut gt = Grid::zeros(w, h);
+        for r in 0..h {
+            for c in 0..w {
+                let f = c as f32 / (w - 1) as f32;
+                sem.channel_mut(0)[r * w + c] = f;
+                sem.channel_mut(3)[r * w + c] = 1.0 - f;
+                gt.set(c, r, law(c, f));
+            }
+        }
+        (sem, gt)
+    }
+
+    /// Cell features only, almost no penalty.
+    fn unpenalised(l2: f64) -> LogLinearConfig {
+        LogLinearConfig {
+            radii_m: vec![],
+            l2,
+            max_iter: 100,
+            on_class_prior: false,
+        }
+    }
+
+    /// With almost no penalty, a model that can express the truth exactly
+    /// recovers it: the fit reaches the likelihood optimum.
+    #[test]
+    fn fit_reaches_the_likelihood_optimum() {
+        let (w, h) = (30, 4);
+        let (sem, mut gt) = ramp(w, h, |_, f| (2.0 * f).exp());
+        gt.normalize_sum();
+        let s = scene("a", sem, gt.clone(), Target::Occupancy);
+        let cfg = unpenalised(1e-8);
+        let ll = LogLinear::fit(&[&s], Target::Occupancy, &cfg).unwrap();
+        let q = ll.predict(&s).unwrap();
+        let kl = crate::metrics::kl_divergence(gt.data(), q.data(), w, h, 1e-12).unwrap();
+        assert!(kl.abs() < 1e-6, "KL at the optimum {kl}");
+    }
+
+    #[test]
+    fn speed_ridge_recovers_a_linear_law() {
+        let (w, h) = (20, 3);
+        // Nobody passed the first column: it must not pull the fit.
+        let (sem, gt) = ramp(w, h, |c, f| if c == 0 { 0.0 } else { 0.5 + f });
+        let s = scene("a", sem, gt.clone(), Target::Speed);
+        let cfg = unpenalised(1e-9);
+        let ll = LogLinear::fit(&[&s], Target::Speed, &cfg).unwrap();
+        let p = ll.predict(&s).unwrap();
+        for c in 1..w {
+            assert!((p.get(c, 1) - gt.get(c, 1)).abs() < 1e-4, "col {c}");
+        }
+    }
+}

@@ -1,0 +1,336 @@
+//! Baselines that need no network: the uniform prior over walkable cells,
+//! the semantic class prior and the log-linear model of context
+//! ([`loglinear`]). Each is fitted on a fold's training maps only; the
+//! networks can also start from one of them ([`NetworkPrior`]).
+
+pub mod loglinear;
+
+pub use loglinear::{LogLinear, LogLinearConfig};
+
+use crate::dataset::{Scene, Target};
+use crate::grid::Grid;
+use crate::semantics::ChannelKind;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BaselineError {
+    #[error("scene \"{0}\" has no walkable cell for a uniform prior")]
+    NothingWalkable(String),
+    #[error("no training scene has {0} ground truth for the class prior")]
+    NoTrainingTruth(Target),
+    #[error("scenes use different class sets ({0} and {1})")]
+    ClassSetMismatch(String, String),
+    #[error("the class prior is zero everywhere on scene \"{0}\"")]
+    EmptyPrior(String),
+}
+
+/// The semantic class prior: each exclusive class's mean ground-truth
+/// density over the training maps (each map's ground truth scaled to mean 1
+/// per cell, so maps of different sizes weigh alike), spread over a test
+/// map by its class fractions and normalised to sum 1. It shows how much
+/// of a prior the classes alone explain, before any context.
+///
+/// For speed, which is not a distribution, it is each class's mean speed
+/// (m/s) over the training cells where someone passed (a class nobody
+/// crossed gets the mean over all classes), mixed by the class fractions.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ClassPrior {
+    pub target: Target,
+    /// Mean density per channel (0 for overlays, which are not used).
+    pub density: Vec<f64>,
+}
+
+impl ClassPrior {
+    pub fn fit(train: &[&Scene], target: Target) -> Result<Self, BaselineError> {
+        let first = train
+            .iter()
+            .find(|s| s.target(target).is_some())
+            .ok_or(BaselineError::NoTrainingTruth(target))?;
+        let set = &first.meta.class_set;
+        let nc = set.len();
+        let (mut mass, mut area) = (vec![0f64; nc], vec![0f64; nc]);
+        let speed = !target.is_distribution();
+        for s in train {
+            let Some(gt) = s.target(target) else { continue };
+            if s.meta.class_set.channels != set.channels {
+                return Err(BaselineError::ClassSetMismatch(
+                    set.name.clone(),
+                    s.meta.class_set.name.clone(),
+                ));
+            }
+            let mean = if speed {
+                1.0
+            } else {
+                gt.sum() / gt.len().max(1) as f64
+            };
+            if mean <= 0.0 {
+                continue;
+            }
+            for (c, ch) in set.channels.iter().enumerate() {
+                if ch.kind != ChannelKind::Exclusive {
+                    continue;
+                }
+                for (&f, &g) in s.semantics.channel(c).iter().zip(gt.data()) {
+                    // Speed is only defined where someone passed.
+                    if speed && g <= 0.0 {
+                        continue;
+                    }
+                    mass[c] += f as f64 * g as f64 / mean;
+                    area[c] += f as f64;
+                }
+            }
+        }
+        let fallback = if !speed {
+            0.0
+        } else {
+            let (m, a) = (mass.iter().sum::<f64>(), area.iter().sum::<f64>());
+            if a > 0.0 {
+                m / a
+            } else {
+                return Err(BaselineError::NoTrainingTruth(target));
+            }
+        };
+        let density = mass
+            .iter()
+            .zip(&area)
+            .zip(&set.channels)
+            .map(|((m, a), ch)| match (ch.kind, *a > 0.0) {
+                (ChannelKind::Exclusive, true) => m / a,
+                (ChannelKind::Exclusive, false) => fallback,
+                _ => 0.0,
+            })
+            .collect();
+        Ok(Self { target, density })
+    }
+
+    pub fn predict(&self, scene: &Scene) -> Result<Grid, BaselineError> {
+        let (w, h) = (scene.meta.width, scene.meta.height);
+        let mut g = Grid::zeros(w, h);
+        for (c, &d) in self.density.iter().enumerate() {
+            if d == 0.0 || c >= scene.semantics.channels() {
+                continue;
+            }
+            for (v, &f) in g.data_mut().iter_mut().zip(scene.semantics.channel(c)) {
+                *v += (f as f64 * d) as f32;
+            }
+        }
+        if self.target.is_distribution() && !g.normalize_sum() {
+            return Err(BaselineError::EmptyPrior(scene.meta.name.clone()));
+        }
+        Ok(g)
+    }
+}
+
+/// The uniform baseline for speed: the training maps' mean speed over the
+/// cells where someone passed, everywhere.
+pub fn mean_speed_prior(train: &[&Scene], test: &Scene) -> Result<Grid, BaselineError> {
+    let (mut sum, mut n) = (0f64, 0usize);
+    for s in train {
+        if let Some(gt) = s.target(Target::Speed) {
+            for &v in gt.data().iter().filter(|v| **v > 0.0) {
+                sum += v as f64;
+                n += 1;
+            }
+        }
+    }
+    if n == 0 {
+        return Err(BaselineError::NoTrainingTruth(Target::Speed));
+    }
+    let mut g = Grid::zeros(test.meta.width, test.meta.height);
+    g.data_mut().fill((sum / n as f64) as f32);
+    Ok(g)
+}
+
+/// The uniform prior over walkable cells: each cell weighted by the fraction
+/// of its area covered by walkable classes ([`ClassSet::walkable`]),
+/// normalised to sum 1.
+///
+/// [`ClassSet::walkable`]: crate::semantics::ClassSet::walkable
+pub fn uniform_walkable_prior(scene: &Scene) -> Result<Grid, BaselineError> {
+    let set = &scene.meta.class_set;
+    let (w, h) = (scene.semantics.width(), scene.semantics.height());
+    let mut g = Grid::zeros(w, h);
+    for (c, walkable) in set.walkable().into_iter().enumerate() {
+        if walkable {
+            for (d, &s) in g.data_mut().iter_mut().zip(scene.semantics.channel(c)) {
+                *d += s;
+            }
+        }
+    }
+    if !g.normalize_sum() {
+        return Err(BaselineError::NothingWalkable(scene.meta.name.clone()));
+    }
+    Ok(g)
+}
+
+/// A baseline as the starting point of a network: the network predicts a
+/// correction to its log-intensity (see `train::Objective::Poisson`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PriorKind {
+    ClassPrior,
+    LogLinear,
+}
+
+impl PriorKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            PriorKind::ClassPrior => "class-prior",
+            PriorKind::LogLinear => "log-linear",
+        }
+    }
+}
+
+impl std::fmt::Display for PriorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for PriorKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "class-prior" => Ok(PriorKind::ClassPrior),
+            "log-linear" => Ok(PriorKind::LogLinear),
+            other => Err(format!(
+                "unknown prior \"{other}\": use class-prior or log-linear"
+            )),
+        }
+    }
+}
+
+/// The share of a uniform distribution mixed into a prior before its
+/// logarithm is taken, so that classes nobody crossed in training keep a
+/// finite log-intensity a network can still raise.
+pub const PRIOR_FLOOR: f64 = 1e-4;
+
+/// A fitted baseline used as a network's prior.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case", tag = "type")]
+pub enum NetworkPrior {
+    ClassPrior(ClassPrior),
+    LogLinear(LogLinear),
+}
+
+impl NetworkPrior {
+    /// Fits `kind` on the training maps (never the test map).
+    pub fn fit(
+        kind: PriorKind,
+        train: &[&Scene],
+        target: Target,
+        loglinear: &LogLinearConfig,
+    ) -> Result<Self, BaselineError> {
+        Ok(match kind {
+            PriorKind::ClassPrior => NetworkPrior::ClassPrior(ClassPrior::fit(train, target)?),
+            PriorKind::LogLinear => {
+                NetworkPrior::LogLinear(LogLinear::fit(train, target, loglinear)?)
+            }
+        })
+    }
+
+    /// The baseline's own prediction (sums to 1).
+    pub fn distribution(&self, scene: &Scene) -> Result<Grid, BaselineError> {
+        match self {
+            NetworkPrior::ClassPrior(p) => p.predict(scene),
+            NetworkPrior::LogLinear(p) => p.predict(scene),
+        }
+    }
+
+    /// `ln(N q_i)` per cell with `q` the floored distribution
+    /// `(1 - PRIOR_FLOOR) q + PRIOR_FLOOR / N`: the log-intensity in units
+    /// of the map's mean cell, the scale a Poisson-trained network predicts.
+    /// Its softmax over the map is the floored distribution exactly.
+    pub fn log_intensity(&self, scene: &Scene) -> Result<Grid, BaselineError> {
+        let mut g = self.distribution(scene)?;
+        let n = g.len() as f64;
+        for v in g.data_mut() {
+            let q = (1.0 - PRIOR_FLOOR) * *v as f64 + PRIOR_FLOOR / n;
+            *v = (n * q).ln() as f32;
+        }
+        Ok(g)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{Provenance, SceneMeta};
+    use crate::grid::Layers;
+    use crate::semantics::ClassSet;
+
+    /// A scene whose classes have uniform densities: pavement 3, terrain 1,
+    /// road 0, laid out as stripes shifted by `offset` (same proportions).
+    fn uniform_density_scene(name: &str, offset: usize) -> Scene {
+        let set = ClassSet::ynet5();
+        let (w, h) = (12, 6);
+        let mut sem = Layers::zeros(set.len(), w, h);
+        let mut gt = Grid::zeros(w, h);
+        for r in 0..h {
+            for c in 0..w {
+                let (ch, d) = match (c + offset) % 6 {
+                    0 | 1 => (0, 3.0), // pavement
+                    2 | 3 => (3, 1.0), // terrain
+                    _ => (1, 0.0),     // road
+                };
+                sem.channel_mut(ch)[r * w + c] = 1.0;
+                gt.set(c, r, d);
+            }
+        }
+        gt.normalize_sum();
+        let mut s = ynet5_scene(name, 0.4, sem);
+        s.occupancy = Some(gt);
+        s
+    }
+
+    /// A scene of the Y-Net 5-class set with no ground truth yet.
+    pub(crate) fn ynet5_scene(name: &str, cell_m: f64, semantics: Layers) -> Scene {
+        Scene {
+            meta: SceneMeta {
+                name: name.into(),
+                cell_m,
+                width: semantics.width(),
+                height: semantics.height(),
+                track_count: None,
+                class_set: ClassSet::ynet5(),
+                provenance: Provenance::default(),
+            },
+            semantics,
+            occupancy: None,
+            dwell: None,
+            stops: None,
+            speed: None,
+            reference: None,
+        }
+    }
+
+    #[test]
+    fn class_prior_is_exact_on_uniform_density_classes() {
+        let train = [uniform_density_scene("a", 0), uniform_density_scene("b", 1)];
+        let refs: Vec<&Scene> = train.iter().collect();
+        let prior = ClassPrior::fit(&refs, Target::Occupancy).unwrap();
+        // Densities in units of the map mean (here 4/3): 3 / (4/3), 1 / (4/3), 0.
+        assert!((prior.density[0] - 2.25).abs() < 1e-6);
+        assert!((prior.density[3] - 0.75).abs() < 1e-6);
+        assert_eq!(prior.density[1], 0.0);
+        let test = uniform_density_scene("t", 4);
+        let pred = prior.predict(&test).unwrap();
+        for (p, t) in pred
+            .data()
+            .iter()
+            .zip(test.occupancy.as_ref().unwrap().data())
+        {
+            assert!((p - t).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn uniform_prior_spreads_over_walkable_area_only() {
+        // Y-Net classes: 0 pavement, 2 structure.
+        let mut sem = Layers::zeros(5, 2, 1);
+        sem.channel_mut(0).copy_from_slice(&[1.0, 0.25]);
+        sem.channel_mut(2).copy_from_slice(&[0.0, 0.75]);
+        let scene = ynet5_scene("t", 1.0, sem);
+        let g = uniform_walkable_prior(&scene).unwrap();
+        assert_eq!(g.data(), &[0.8, 0.2]);
+    }
+}
