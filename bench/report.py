@@ -9,6 +9,13 @@ bench/run.sh), prints the table and writes OUT_DIR/latest.json and
 OUT_DIR/latest.md. With several rounds each side's time is the median of its
 round medians and the ratio the median of the per-round ratios, with their
 range. Standard library only.
+
+bench/run.sh passes OUT_DIR = bench/results, so latest.* holds the last run
+only. Keep a run worth keeping by copying both files into the folder of its
+machine and date, bench/results/YYYY-MM-DD-<machine>/ (e.g.
+2026-12-17-epyc-avx2/), as YYYY-MM-DD-<label>.{json,md}, with a line for it in
+that folder's README.md (machine, command, time and goal-row ratios; a new
+machine or date gets a new folder with such a README).
 """
 
 import json

@@ -12,6 +12,11 @@
 # alternating loop N times; the table then gives each side's median of its
 # N medians and the median (and range) of the N per-round ratios, which a
 # slow minute on a shared machine moves far less than one round's ratio.
+# latest.* is overwritten by the next run: copy a run worth keeping into the
+# folder of its machine and date, bench/results/YYYY-MM-DD-<machine>/ (e.g.
+# 2026-12-17-epyc-avx2/), as YYYY-MM-DD-<label>.{json,md}, and add its line
+# to that folder's README.md (machine, command, each file's time and goal-row
+# ratios; a new machine or date gets a new folder with such a README).
 #
 # Environment: BENCH_THREADS (default 2) threads on both sides;
 # OMP_WAIT_POLICY (default PASSIVE: PyTorch's OpenMP workers otherwise spin

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The coefficients of the forward GELU's erf (crates/semapp-core/src/models/gelu.rs).
+"""The coefficients of the forward GELU's erf (crates/semapp-core/src/kernels/gelu.rs).
 
 Run (from the repository root, with any Python 3 that has numpy, such as
 the bench/.venv that bench/run.sh creates):

@@ -37,9 +37,11 @@ use semapp_core::dataset::{read_npy, write_npy, Target};
 use semapp_core::grid::{Grid, Layers};
 use semapp_core::metrics::{spatial_emd, GroundDistance};
 use semapp_core::models::{Arch, ModelKind, ModelSpec, Network};
+use semapp_core::objective::loss;
+use semapp_core::predict::Predictor;
 use semapp_core::priors::{build_priors, GridSpec, PriorOptions};
 use semapp_core::tracks::{read_sdd_annotations, SddOptions};
-use semapp_core::train::{loss, optimizer, Predictor, Recipe};
+use semapp_core::train::{optimizer, Recipe};
 use serde_json::{json, Value};
 
 const BATCH: usize = 32;

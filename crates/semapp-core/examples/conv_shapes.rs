@@ -1,13 +1,13 @@
 //! flex's 3x3 convolutions on CNN-31's dense-layer shapes (batch 32, 12
 //! output channels, input channels and sizes of its blocks): the forward,
 //! the input gradient both ways (burn's transposed convolution and the
-//! flipped-kernel convolution that vendor/burn-flex now uses from 8 input
+//! flipped-kernel convolution that vendor/burn-flex uses from 8 input
 //! channels) and the weight gradient, each with its GFLOP/s.
 //!
 //! `RAYON_NUM_THREADS=2 cargo run --release -p semapp-core --example conv_shapes`
 //!
-//! Median of 7 timed runs after one warm-up; runs vary by 10-30 % with the
-//! machine's load.
+//! Median of 7 timed runs after one warm-up; runs vary with the machine's
+//! load, so compare rows of one run.
 
 use burn::prelude::*;
 use burn::tensor::module::{conv2d, conv2d_weight_backward, conv_transpose2d};

@@ -1,11 +1,11 @@
 //! The `gemm` crate alone on semapp2 tiny's matrix-product shapes (batch 32
 //! of 65 tokens = 2080 rows): GFLOP/s of one product on two threads (gemm's
-//! own threading) and on one, of 32 per-sample products over the pool (how
-//! flex ran `linear` before it folded batches), and of a deep product split
-//! into two halves of its inner dimension (how flex runs weight gradients
-//! now). Best of 30 runs each. Then, with the variants taking turns
-//! (medians of 40 turns, which a shared machine's slow minutes move far
-//! less than a best-of): gemm's threads against row blocks of one thread
+//! own threading) and on one, of 32 per-sample products over the pool (a
+//! batched `linear` left unfolded), and of a deep product split into two
+//! halves of its inner dimension (the vendored flex's split-k path for
+//! weight gradients). Best of 30 runs each. Then, with the variants taking
+//! turns (medians of 40 turns, which a shared machine's slow minutes move
+//! far less than a best-of): gemm's threads against row blocks of one thread
 //! each, the weight gradients' operand layouts, and gemm's blocking of the
 //! inner dimension against calls of fewer inner steps. `small` instead
 //! times semapp2 small's forward products. See docs/performance.md.
@@ -170,7 +170,8 @@ unsafe fn product_into(
 }
 
 /// semapp2 small's forward products (encoder 384 wide, decoder 512), for
-/// `gemm_shapes small`: the one row where PyTorch is ahead on AVX2.
+/// `gemm_shapes small`: the row whose ratio to PyTorch is closest to 1
+/// (docs/performance.md).
 const SMALL: [Shape; 9] = [
     fwd("qkv, forward", 1152, 384),
     fwd("proj, forward", 384, 384),
@@ -335,10 +336,11 @@ fn main() {
             s.name
         );
     }
-    // gemm's own blocking of the inner dimension (kc = k up to 512 on this
-    // machine) against calls of 256, 192 or 128 inner steps each, added
-    // into the output: does a smaller kc than gemm picks pay? One thread,
-    // the variants take turns (medians of 40).
+    // gemm's own blocking of the inner dimension (its kc, picked from the
+    // CPU's cache sizes and the product's shape) against calls of 256, 192
+    // or 128 inner steps each, added into the output: does a smaller kc
+    // than gemm picks pay? One thread, the variants take turns (medians of
+    // 40).
     header("k pieces, 1 thread", ["one call", "256", "192", "128"]);
     for s in shapes.iter().filter(|s| !s.lhs_t) {
         let (m, n, k) = (s.m, s.n, s.k);
@@ -386,7 +388,7 @@ fn main() {
         ("scores q k^T, d 32", 65, 65, 32),
         ("scores, 64 tokens", 64, 64, 64),
         // What the attention kernel hands gemm once the class token's
-        // column is apart (models/attention.rs `product`).
+        // column is apart (kernels/attention.rs `product`).
         ("scores, 64 columns", 65, 64, 64),
     ] {
         let s = Shape {

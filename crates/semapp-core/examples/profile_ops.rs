@@ -151,7 +151,7 @@ fn main() {
         ),
     ] {
         bench(name, count, runs, &[[B, N, 3, h, hd]], |x| {
-            semapp_core::models::attention::attention(x[0].clone())
+            semapp_core::kernels::attention::attention(x[0].clone())
         });
     }
     let g = rand([192], &dev).into_data();
@@ -165,7 +165,7 @@ fn main() {
         gelu(x[0].clone())
     });
     bench("gelu, semapp's flex kernel", 6, runs, &[[B, N, 768]], |x| {
-        semapp_core::models::gelu::gelu(x[0].clone(), None)
+        semapp_core::kernels::gelu::gelu(x[0].clone(), None)
     });
     bench(
         "add [32,65,192]",

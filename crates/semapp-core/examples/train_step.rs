@@ -9,7 +9,7 @@ use burn::prelude::*;
 use burn::tensor::Distribution;
 use semapp_core::dataset::Target;
 use semapp_core::models::{ModelKind, ModelSpec};
-use semapp_core::train::loss;
+use semapp_core::objective::loss;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();

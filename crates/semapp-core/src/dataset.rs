@@ -22,15 +22,13 @@ use npyz::WriterBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::grid::{Grid, Layers};
+use crate::io::at as io;
 use crate::semantics::ClassSet;
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
     #[error("{path}: invalid scene.toml: {message}")]
     Meta { path: PathBuf, message: String },
     #[error("{path}: {message}")]
@@ -50,16 +48,14 @@ pub enum DatasetError {
     Inconsistent { name: String, message: String },
     #[error("scene \"{0}\" given twice")]
     Duplicate(String),
+    #[error(
+        "{path}: already holds scene(s) {}; nothing was written (replace them with --overwrite)",
+        names.join(", ")
+    )]
+    Exists { path: PathBuf, names: Vec<String> },
 }
 
 type Result<T> = std::result::Result<T, DatasetError>;
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
-    move |source| DatasetError::Io {
-        path: path.to_owned(),
-        source,
-    }
-}
 
 /// Where a scene came from, for reports and reproducibility.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -336,10 +332,7 @@ pub fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> Result<()> {
         w.extend(data.iter().copied()).map_err(io(path))?;
         w.finish().map_err(io(path))?;
     }
-    tmp.persist(path).map_err(|e| DatasetError::Io {
-        path: path.to_owned(),
-        source: e.error,
-    })?;
+    tmp.persist(path).map_err(|e| io(path)(e.error))?;
     Ok(())
 }
 
@@ -405,13 +398,17 @@ pub fn list_scenes(dataset: &Path) -> Result<Vec<String>> {
 /// in a hidden directory inside the dataset and moved into place by
 /// [`DatasetWriter::commit`]. Dropping the writer without committing
 /// removes the staging directory, so an error leaves the dataset as it was.
+/// Scenes already in the dataset are kept (the commit fails, naming them)
+/// unless the writer was made with [`DatasetWriter::overwrite`].
 pub struct DatasetWriter {
     root: PathBuf,
     staging: Option<tempfile::TempDir>,
     names: Vec<String>,
+    overwrite: bool,
 }
 
 impl DatasetWriter {
+    /// A writer that refuses to replace existing scenes.
     pub fn create(root: &Path) -> Result<Self> {
         std::fs::create_dir_all(root).map_err(io(root))?;
         let staging = tempfile::Builder::new()
@@ -422,7 +419,14 @@ impl DatasetWriter {
             root: root.to_owned(),
             staging: Some(staging),
             names: Vec::new(),
+            overwrite: false,
         })
+    }
+
+    /// Whether the commit replaces scenes of the same name already in the dataset.
+    pub fn overwrite(mut self, overwrite: bool) -> Self {
+        self.overwrite = overwrite;
+        self
     }
 
     /// Stages one scene.
@@ -438,11 +442,25 @@ impl DatasetWriter {
         Ok(())
     }
 
-    /// Moves every staged scene into the dataset, replacing scenes of the same name.
+    /// Moves every staged scene into the dataset. Scenes of the same name are
+    /// replaced if the writer overwrites; otherwise nothing moves and the
+    /// error names every clash.
     pub fn commit(mut self) -> Result<Vec<String>> {
         let Some(staging) = self.staging.take() else {
             return Ok(Vec::new());
         };
+        if !self.overwrite {
+            let clashes: Vec<String> = (self.names.iter())
+                .filter(|n| self.root.join(n).exists())
+                .cloned()
+                .collect();
+            if !clashes.is_empty() {
+                return Err(DatasetError::Exists {
+                    path: self.root.clone(),
+                    names: clashes,
+                });
+            }
+        }
         for name in &self.names {
             let target = self.root.join(name);
             if target.exists() {
@@ -457,9 +475,10 @@ impl DatasetWriter {
     }
 }
 
-/// Writes one scene atomically (see [`DatasetWriter`]).
-pub fn write_scene(dataset: &Path, scene: &Scene) -> Result<()> {
-    let mut w = DatasetWriter::create(dataset)?;
+/// Writes one scene atomically (see [`DatasetWriter`]), replacing a scene of
+/// the same name if `overwrite`.
+pub fn write_scene(dataset: &Path, scene: &Scene, overwrite: bool) -> Result<()> {
+    let mut w = DatasetWriter::create(dataset)?.overwrite(overwrite);
     w.add(scene)?;
     w.commit().map(|_| ())
 }
@@ -500,7 +519,7 @@ mod tests {
     fn scene_round_trip() {
         let dir = tempfile::tempdir().unwrap();
         let scene = tiny_scene("a");
-        write_scene(dir.path(), &scene).unwrap();
+        write_scene(dir.path(), &scene, false).unwrap();
         let back = Scene::read(&dir.path().join("a")).unwrap();
         assert_eq!(back, scene);
         assert_eq!(list_scenes(dir.path()).unwrap(), ["a"]);
@@ -542,12 +561,39 @@ mod tests {
     }
 
     #[test]
-    fn commit_replaces_existing_scene() {
+    fn commit_refuses_existing_scene_and_writes_nothing() {
         let dir = tempfile::tempdir().unwrap();
-        write_scene(dir.path(), &tiny_scene("a")).unwrap();
+        write_scene(dir.path(), &tiny_scene("a"), false).unwrap();
+        let mut w = DatasetWriter::create(dir.path()).unwrap();
+        w.add(&tiny_scene("b")).unwrap();
+        let mut a = tiny_scene("a");
+        a.meta.track_count = Some(99);
+        w.add(&a).unwrap();
+        let err = w.commit().unwrap_err();
+        assert!(
+            matches!(&err, DatasetError::Exists { names, .. } if names == &["a"]),
+            "{err}"
+        );
+        assert!(err.to_string().contains("--overwrite"), "{err}");
+        // Neither the new scene nor staging is left; the old scene is intact.
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        assert_eq!(left, ["a"]);
+        assert_ne!(
+            Scene::read(&dir.path().join("a")).unwrap().meta.track_count,
+            Some(99)
+        );
+    }
+
+    #[test]
+    fn commit_replaces_existing_scene_when_overwriting() {
+        let dir = tempfile::tempdir().unwrap();
+        write_scene(dir.path(), &tiny_scene("a"), false).unwrap();
         let mut s = tiny_scene("a");
         s.meta.track_count = Some(99);
-        write_scene(dir.path(), &s).unwrap();
+        write_scene(dir.path(), &s, true).unwrap();
         assert_eq!(
             Scene::read(&dir.path().join("a")).unwrap().meta.track_count,
             Some(99)

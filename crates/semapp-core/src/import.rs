@@ -8,6 +8,7 @@ use rayon::prelude::*;
 
 use crate::dataset::{Provenance, Scene, SceneMeta};
 use crate::grid::cells_that_fit;
+use crate::io::at as io;
 use crate::priors::{build_priors, AuthorsGrids, GridSpec, PriorOptions};
 use crate::semantics::{
     load_colour_map, load_index_map, ClassSet, ColourTolerance, LabelMap, SemanticsError,
@@ -25,11 +26,8 @@ pub enum ImportError {
     Tracks(#[from] TracksError),
     #[error(transparent)]
     Priors(#[from] crate::priors::PriorsError),
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
     #[error("{path}:{line}: {message}")]
     Syntax {
         path: PathBuf,
@@ -56,13 +54,6 @@ pub enum ImportError {
 }
 
 type Result<T> = std::result::Result<T, ImportError>;
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ImportError + '_ {
-    move |source| ImportError::Io {
-        path: path.to_owned(),
-        source,
-    }
-}
 
 /// Settings shared by the importers.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -20,11 +20,8 @@ use crate::tracks::{Track, TrackSet};
 
 #[derive(Debug, thiserror::Error)]
 pub enum PriorsError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
     #[error("{path}:{line}: {message}")]
     Syntax {
         path: PathBuf,
@@ -426,10 +423,7 @@ fn stopped_samples(track: &Track, speeds: &[f64], opts: &PriorOptions) -> Vec<bo
 /// Reads one of the authors' `humandensity-*.csv` grids: comma-separated
 /// numbers, one row of cells per line.
 pub fn read_density_csv(path: &Path) -> Result<Grid> {
-    let text = std::fs::read_to_string(path).map_err(|source| PriorsError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(crate::io::at(path))?;
     let mut data = Vec::new();
     let mut width = None;
     let mut height = 0usize;

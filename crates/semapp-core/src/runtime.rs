@@ -7,12 +7,11 @@
 /// over and over (CNN-31's dense blocks concatenate `[32, c, 64, 64]`
 /// tensors of up to 35 MB). glibc serves every block above its mmap
 /// threshold (adaptive, at most 32 MiB) with a fresh mapping and returns
-/// it on free, so each one costs page faults and the kernel's zeroing,
-/// 20% of a CNN training step's profile. With the threshold raised and
-/// trimming deferred, freed blocks are reused. Measured on the 2-core
-/// development machine (`docs/performance.md`): CNN-31 training step
-/// 12.2 -> 7.5 s, semapp2 tiny 0.80 -> 0.70 s. The cost is that the
-/// process keeps its peak heap until it exits.
+/// it on free, so each one costs page faults and the kernel's zeroing, a
+/// large share of a CNN training step. With the threshold raised and
+/// trimming deferred, freed blocks are reused instead of mapped afresh
+/// (figures in `docs/performance.md`). The cost is that the process keeps
+/// its peak heap until it exits.
 ///
 /// Call it once, early, before threads allocate. The environment variable
 /// `SEMAPP_MALLOC=default` leaves the allocator alone (to measure without
@@ -50,10 +49,10 @@ pub fn keep_freed_memory() -> bool {
 /// From a worker, the caller works on its share at once. The job stays on
 /// the calling thread (rather than moving to a pool worker), so its
 /// allocations stay in glibc's main arena, which [`keep_freed_memory`]
-/// tunes: moved to a worker, CNN-31's 35 MB buffers went through a
-/// worker arena's 64 MB heaps and the training step slowed by 24-36 %.
-/// Measured on the 2-core development machine (docs/performance.md, item
-/// 29): semapp2 tiny training step 345 -> 296 ms, CNN-31 3.08 -> 2.68 s.
+/// tunes: on a worker, CNN-31's 35 MB buffers would go through a worker
+/// arena's 64 MB heaps, which do not keep them for reuse, and its training
+/// step would slow down. Saving the wake-ups speeds up training and
+/// inference of both the ViTs and the CNN (figures in docs/performance.md).
 ///
 /// Call it once, early, from the thread that runs the work (`main`). That
 /// thread stays in the pool for good, and runs other jobs only while it

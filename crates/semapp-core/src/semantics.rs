@@ -21,11 +21,8 @@ use crate::grid::{axis_weights, cells_that_fit, resample_area, Layers};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SemanticsError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
     #[error("{path}: cannot decode image: {source}")]
     Image {
         path: PathBuf,
@@ -112,10 +109,7 @@ pub struct LabelMap {
 
 impl LabelMap {
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| SemanticsError::Io {
-            path: path.to_owned(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path).map_err(crate::io::at(path))?;
         Self::parse(&text, path)
     }
 
@@ -404,15 +398,9 @@ pub struct PixelMap {
 
 fn open_image(path: &Path) -> Result<image::DynamicImage> {
     image::ImageReader::open(path)
-        .map_err(|source| SemanticsError::Io {
-            path: path.to_owned(),
-            source,
-        })?
+        .map_err(crate::io::at(path))?
         .with_guessed_format()
-        .map_err(|source| SemanticsError::Io {
-            path: path.to_owned(),
-            source,
-        })?
+        .map_err(crate::io::at(path))?
         .decode()
         .map_err(|source| SemanticsError::Image {
             path: path.to_owned(),

@@ -11,11 +11,8 @@ use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TracksError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
     #[error("{path}:{line}: {message}")]
     Syntax {
         path: PathBuf,
@@ -107,19 +104,12 @@ impl SddOptions {
     }
 }
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TracksError + '_ {
-    move |source| TracksError::Io {
-        path: path.to_owned(),
-        source,
-    }
-}
-
 /// Reads an SDD `annotations.txt`: space-separated
 /// `track xmin ymin xmax ymax frame lost occluded generated "label"`, one row
 /// per track per frame. Streams the file line by line into one reused
 /// buffer; keeps the box centre of rows whose label is selected.
 pub fn read_sdd_annotations(path: &Path, opts: &SddOptions) -> Result<TrackSet> {
-    let file = File::open(path).map_err(io_err(path))?;
+    let file = File::open(path).map_err(crate::io::at(path))?;
     let mut reader = BufReader::with_capacity(1 << 16, file);
     let wanted: Vec<Vec<u8>> = opts
         .labels
@@ -131,7 +121,9 @@ pub fn read_sdd_annotations(path: &Path, opts: &SddOptions) -> Result<TrackSet> 
     let mut line_no = 0usize;
     loop {
         buf.clear();
-        let n = reader.read_until(b'\n', &mut buf).map_err(io_err(path))?;
+        let n = reader
+            .read_until(b'\n', &mut buf)
+            .map_err(crate::io::at(path))?;
         if n == 0 {
             break;
         }
@@ -270,11 +262,11 @@ fn parse_sdd_row(line: &[u8]) -> std::result::Result<SddRow<'_>, String> {
 /// Reads a plain trajectory CSV `track_id,t_s,x_m,y_m` (header optional;
 /// `#` comments and blank lines ignored). All tracks get the label "Pedestrian".
 pub fn read_track_csv(path: &Path) -> Result<TrackSet> {
-    let file = File::open(path).map_err(io_err(path))?;
+    let file = File::open(path).map_err(crate::io::at(path))?;
     let reader = BufReader::new(file);
     let mut rows: HashMap<u64, Track> = HashMap::new();
     for (i, line) in reader.lines().enumerate() {
-        let line = line.map_err(io_err(path))?;
+        let line = line.map_err(crate::io::at(path))?;
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
@@ -347,7 +339,7 @@ impl SddScales {
     /// full YAML parser is not needed for this fixed shape; anything else is
     /// reported with its line.
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+        let text = std::fs::read_to_string(path).map_err(crate::io::at(path))?;
         let mut scales = HashMap::new();
         let mut scene: Option<String> = None;
         let mut video: Option<String> = None;

@@ -20,12 +20,15 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::baselines::{BaselineError, LogLinearConfig, NetworkPrior, PriorKind};
+use crate::baselines::{BaselineError, LogLinearConfig, NetworkPrior};
 use crate::crops::{extract, CropSampler, CropWindow, Symmetry};
 use crate::dataset::{Scene, Target};
 use crate::grid::{Grid, Layers};
+use crate::io::{self as fsio, IoError};
 use crate::models::vit::mask_rng;
-use crate::models::{batch_tensor, unbatch, ModelKind, ModelSpec, ModelsError, Network, PatchMask};
+use crate::models::{batch_tensor, ModelKind, ModelSpec, ModelsError, Network, PatchMask};
+use crate::objective::{objective_loss, output, scale_target, Objective, TargetScale};
+use crate::predict::{prior_offsets, MapPredictor, PredictError, PRIOR_FILE};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -33,11 +36,8 @@ pub enum TrainError {
     Models(#[from] ModelsError),
     #[error(transparent)]
     Crops(#[from] crate::crops::CropsError),
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] IoError),
     #[error("{path}: {message}")]
     Run { path: PathBuf, message: String },
     #[error("invalid training setup: {0}")]
@@ -46,54 +46,13 @@ pub enum TrainError {
     Prior(#[from] BaselineError),
     #[error(transparent)]
     Metrics(#[from] crate::metrics::MetricsError),
+    #[error(transparent)]
+    Predict(#[from] PredictError),
 }
 
-mod adamw;
-pub use adamw::FusedAdamW;
+pub use crate::kernels::adamw::FusedAdamW;
 
 type Result<T> = std::result::Result<T, TrainError>;
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
-    move |source| TrainError::Io {
-        path: path.to_owned(),
-        source,
-    }
-}
-
-/// Speeds are divided by this before training (and multiplied back after
-/// prediction), so that targets lie in [0, 1] like the sigmoid output.
-pub const SPEED_SCALE_MPS: f32 = 3.0;
-
-/// How ground-truth distributions are scaled into training targets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TargetScale {
-    /// Each map divided by its maximum (values in [0, 1]; the authors' CNN
-    /// recipe, and our default for every model).
-    Max,
-    /// Each map normalised to sum 1, as the paper trained its ViT: values
-    /// of about 1e-4, which a sigmoid output reaches only with tiny gradients.
-    Sum,
-    /// The square root of each map divided by its maximum; predictions are
-    /// squared back. MSE on square roots is the Hellinger distance, which
-    /// weighs the many small densities (where KL is lost) far more than MSE
-    /// on the densities themselves.
-    SqrtMax,
-    /// Each map divided by its mean cell value (mean 1 per map): the
-    /// intensity scale of the Poisson objective.
-    Mean,
-}
-
-impl TargetScale {
-    /// Maps a network output back to the scale of [`TargetScale::Max`]
-    /// (distributions only; normalising to sum 1 happens after assembly).
-    fn unscale(self, v: f32) -> f32 {
-        match self {
-            TargetScale::SqrtMax => v * v,
-            _ => v,
-        }
-    }
-}
 
 /// The optimiser recipe.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -171,52 +130,6 @@ impl Recipe {
             r.base_lr = 1e-3;
         }
         r
-    }
-}
-
-/// What a network is trained to predict, and against what.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", tag = "type")]
-pub enum Objective {
-    /// The paper's: outputs in [0, 1] (sigmoid / softmax pair), MSE for
-    /// the ViTs and binary cross entropy for the CNN, on scaled targets.
-    #[default]
-    Paper,
-    /// A log-intensity head `z` and the Poisson loss `mean(exp(z) − y z)`
-    /// against targets scaled to mean 1 per map ([`TargetScale::Mean`]).
-    /// For one map, its optimum over the total is the multinomial
-    /// likelihood, so minimising it minimises KL(P‖Q), the score. With a
-    /// `prior`, the network predicts a correction: `z = ln λ_prior + f(x)`,
-    /// the prior refitted on the run's training maps, and `f`'s last layer
-    /// starts at zero, so the untrained network is the prior exactly.
-    /// Distributions only (not speed).
-    Poisson { prior: Option<PriorKind> },
-}
-
-impl Objective {
-    pub fn prior(self) -> Option<PriorKind> {
-        match self {
-            Objective::Paper => None,
-            Objective::Poisson { prior } => prior,
-        }
-    }
-}
-
-impl std::str::FromStr for Objective {
-    type Err = String;
-    /// `paper`, `poisson`, `poisson+class-prior` or `poisson+log-linear`.
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s.split_once('+') {
-            None if s == "paper" => Ok(Objective::Paper),
-            None if s == "poisson" => Ok(Objective::Poisson { prior: None }),
-            Some(("poisson", prior)) => Ok(Objective::Poisson {
-                prior: Some(prior.parse()?),
-            }),
-            _ => Err(format!(
-                "unknown objective \"{s}\": use paper, poisson, poisson+class-prior or \
-                 poisson+log-linear"
-            )),
-        }
     }
 }
 
@@ -347,57 +260,11 @@ pub trait TrainObserver {
 pub struct Silent;
 impl TrainObserver for Silent {}
 
-/// Scales one scene's target grid into training values (see [`TargetScale`]).
-pub fn scale_target(grid: &Grid, target: Target, scale: TargetScale) -> Grid {
-    let mut g = grid.clone();
-    if target == Target::Speed {
-        g.data_mut()
-            .iter_mut()
-            .for_each(|v| *v = (*v / SPEED_SCALE_MPS).clamp(0.0, 1.0));
-        return g;
-    }
-    match scale {
-        TargetScale::Max => {
-            let m = g.max();
-            if m > 0.0 {
-                g.data_mut().iter_mut().for_each(|v| *v /= m);
-            }
-        }
-        TargetScale::Sum => {
-            g.normalize_sum();
-        }
-        TargetScale::SqrtMax => {
-            let m = g.max();
-            if m > 0.0 {
-                g.data_mut().iter_mut().for_each(|v| *v = (*v / m).sqrt());
-            }
-        }
-        TargetScale::Mean => {
-            let m = g.sum() / g.len().max(1) as f64;
-            if m > 0.0 {
-                g.data_mut()
-                    .iter_mut()
-                    .for_each(|v| *v = (*v as f64 / m) as f32);
-            }
-        }
-    }
-    g
-}
-
 /// A scene prepared for training: its targets already scaled, and with a
 /// prior, the prior's log-intensity per target (`[targets, H, W]`).
 struct PreparedScene {
     scene: Scene,
     offset: Option<Layers>,
-}
-
-/// The prior's log-intensity of `scene` for each target (`[targets, H, W]`).
-fn prior_offsets(priors: &[NetworkPrior], scene: &Scene) -> Result<Layers> {
-    let grids = priors
-        .iter()
-        .map(|p| p.log_intensity(scene))
-        .collect::<std::result::Result<Vec<_>, _>>()?;
-    Layers::stack(&grids).ok_or_else(|| TrainError::Setup("a prior for no target".into()))
 }
 
 fn prepare(
@@ -495,27 +362,6 @@ fn make_batch(
     })
 }
 
-/// The network's output under `objective`: the paper's activations, or
-/// the log-intensity (plus the prior's, when there is one).
-fn output(
-    net: &Network,
-    objective: Objective,
-    x: Tensor<4>,
-    mask: Option<&PatchMask>,
-    offset: Option<Tensor<4>>,
-) -> Tensor<4> {
-    match objective {
-        Objective::Paper => net.forward(x, mask),
-        Objective::Poisson { .. } => {
-            let z = net.log_intensity(x, mask);
-            match offset {
-                Some(o) => z + o,
-                None => z,
-            }
-        }
-    }
-}
-
 /// Collects the parameters that get no weight decay: biases and norm
 /// weights (rank 1) and the class/mask tokens (as MAE).
 struct NoDecay(Vec<ParamId>);
@@ -574,49 +420,6 @@ pub fn learning_rate(recipe: &Recipe, kind: ModelKind, t: f64, global_step: usiz
     recipe.min_lr + (lr - recipe.min_lr) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
 }
 
-/// Log-intensities are clamped here in the Poisson loss: `exp` of more
-/// stays finite in f32, and no map's cell is 10^6 times its mean.
-const MAX_LOG_INTENSITY: f32 = 14.0;
-
-/// The Poisson loss `mean(exp(z) − y z)` of log-intensities `z` against
-/// targets `y` (mean 1 per map); its minimum over `z` is at `exp(z) = y`.
-pub fn poisson_loss(z: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
-    let z = z.clamp_max(MAX_LOG_INTENSITY);
-    (z.clone().exp() - target * z).mean()
-}
-
-/// The loss of a batch under `objective`: [`poisson_loss`], or the paper's
-/// ([`loss`]).
-pub fn objective_loss(
-    objective: Objective,
-    kind: ModelKind,
-    pred: Tensor<4>,
-    target: Tensor<4>,
-) -> Tensor<1> {
-    match objective {
-        Objective::Paper => loss(kind, pred, target),
-        Objective::Poisson { .. } => poisson_loss(pred, target),
-    }
-}
-
-/// The paper's loss of a batch: MSE for the ViTs (the mean over patches of
-/// the per-patch mean squared error, equal to the plain mean for equal
-/// patches), binary cross entropy for the CNN.
-pub fn loss(kind: ModelKind, pred: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
-    match kind {
-        ModelKind::Semapp => {
-            let eps = 1e-7;
-            let p = pred.clamp(eps, 1.0 - eps);
-            let l = target.clone() * p.clone().log() + (target.neg() + 1.0) * (p.neg() + 1.0).log();
-            l.mean().neg()
-        }
-        _ => (pred - target).powi_scalar(2).mean(),
-    }
-}
-
-/// The file of a run's fitted priors.
-pub const PRIOR_FILE: &str = "prior.json";
-
 /// A training run in a directory.
 pub struct Trainer {
     pub config: TrainConfig,
@@ -624,38 +427,11 @@ pub struct Trainer {
     device: Device,
 }
 
-pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| TrainError::Run {
-        path: path.to_owned(),
-        message: e.to_string(),
-    })?;
-    atomic_write(path, text.as_bytes())
-}
-
-fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(path))?;
-    std::fs::write(tmp.path(), bytes).map_err(io(path))?;
-    tmp.persist(path).map_err(|e| TrainError::Io {
-        path: path.to_owned(),
-        source: e.error,
-    })?;
-    Ok(())
-}
-
-pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(io(path))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::Run {
-        path: path.to_owned(),
-        message: e.to_string(),
-    })
-}
-
 /// Saves weights atomically: burnpack writes to a temporary name first.
 fn save_net(net: &Network, path: &Path) -> Result<()> {
     let tmp = path.with_extension("tmp.bpk");
     net.save(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(io(path))
+    Ok(fsio::rename(&tmp, path)?)
 }
 
 impl Trainer {
@@ -668,8 +444,8 @@ impl Trainer {
                 dir.display()
             )));
         }
-        std::fs::create_dir_all(dir).map_err(io(dir))?;
-        write_json(&dir.join("config.json"), &config)?;
+        fsio::create_dir_all(dir)?;
+        fsio::write_json(&dir.join("config.json"), &config)?;
         Ok(Self {
             config,
             dir: dir.to_owned(),
@@ -679,7 +455,7 @@ impl Trainer {
 
     /// Reopens a run to continue it.
     pub fn open(dir: &Path, device: Device) -> Result<Self> {
-        let config: TrainConfig = read_json(&dir.join("config.json"))?;
+        let config: TrainConfig = fsio::read_json(&dir.join("config.json"))?;
         Ok(Self {
             config,
             dir: dir.to_owned(),
@@ -690,7 +466,7 @@ impl Trainer {
     pub fn state(&self) -> Result<Option<RunState>> {
         let p = self.dir.join("state.json");
         if p.exists() {
-            Ok(Some(read_json(&p)?))
+            Ok(Some(fsio::read_json(&p)?))
         } else {
             Ok(None)
         }
@@ -705,7 +481,7 @@ impl Trainer {
         };
         let path = self.dir.join(PRIOR_FILE);
         if path.exists() {
-            return read_json(&path);
+            return Ok(fsio::read_json(&path)?);
         }
         let train: Vec<&Scene> = self
             .config
@@ -725,7 +501,7 @@ impl Trainer {
             .iter()
             .map(|&t| NetworkPrior::fit(kind, &train, t, &self.config.loglinear))
             .collect::<std::result::Result<Vec<_>, _>>()?;
-        write_json(&path, &priors)?;
+        fsio::write_json(&path, &priors)?;
         Ok(priors)
     }
 
@@ -923,9 +699,9 @@ impl Trainer {
                 path: optim_path.clone(),
                 message: e.to_string(),
             })?;
-            std::fs::rename(&tmp, &optim_path).map_err(io(&optim_path))?;
+            fsio::rename(&tmp, &optim_path)?;
             write_metrics(&self.dir, &state.history)?;
-            write_json(&self.dir.join("state.json"), &state)?;
+            fsio::write_json(&self.dir.join("state.json"), &state)?;
             observer.on_epoch_end(&record, improved);
         }
         Ok(state)
@@ -1000,303 +776,15 @@ fn write_metrics(dir: &Path, history: &[EpochRecord]) -> Result<()> {
             r.epoch, r.train_loss, r.val_loss, r.lr, r.seconds
         ));
     }
-    atomic_write(&dir.join("metrics.csv"), csv.as_bytes())?;
-    let png = crate::export::render_loss_curve(history, 640, 360);
+    fsio::atomic_write(&dir.join("metrics.csv"), csv.as_bytes())?;
+    let train: Vec<f64> = history.iter().map(|h| h.train_loss).collect();
+    let val: Vec<f64> = history.iter().map(|h| h.val_loss).collect();
+    let png = crate::rendering::render_loss_curve(&train, &val, 640, 360);
     let path = dir.join("loss.png");
     let tmp = dir.join("loss.tmp.png");
     png.save(&tmp).map_err(|e| TrainError::Run {
         path: path.clone(),
         message: e.to_string(),
     })?;
-    std::fs::rename(&tmp, &path).map_err(io(&path))
-}
-
-/// Whole-map prediction with a network in memory (trained or training).
-struct MapPredictor<'a> {
-    net: &'a Network,
-    spec: &'a ModelSpec,
-    objective: Objective,
-    target_scale: TargetScale,
-    device: &'a Device,
-}
-
-impl MapPredictor<'_> {
-    /// Every window's output, averaged over overlaps, `[targets, H, W]` on
-    /// the map's own extent: the paper's activations mapped back to the
-    /// max scale, or log-intensities (averaged in log space, so windows
-    /// agree on one scale: the Poisson loss fixes each cell's absolute
-    /// intensity, not only its share of a window). Also the coverage.
-    fn assemble(
-        &self,
-        semantics: &Layers,
-        windows: &[CropWindow],
-        batch: usize,
-    ) -> Result<(Layers, f64)> {
-        let size = windows.first().map_or(0, |w| w.size);
-        let padded = crate::crops::pad_to(semantics, size);
-        let mut asm = crate::crops::MapAssembler::new(
-            self.spec.targets.len(),
-            padded.width(),
-            padded.height(),
-        );
-        // As few batches as `batch` allows, all but the last of one size
-        // (40 windows at batch 32 run as 20 + 20, not 32 + 8): a small last
-        // batch runs its products at a fraction of the others' rate.
-        let batches = windows.len().div_ceil(batch.max(1)).max(1);
-        for chunk in windows.chunks(windows.len().div_ceil(batches).max(1)) {
-            let crops: Vec<Layers> = chunk
-                .iter()
-                .map(|w| padded.window(w.col, w.row, w.size, w.size))
-                .collect();
-            let refs: Vec<&Layers> = crops.iter().collect();
-            let x = batch_tensor(&refs, self.device);
-            let out = unbatch(output(self.net, self.objective, x, None, None));
-            for (w, mut p) in chunk.iter().zip(out) {
-                if self.objective == Objective::Paper {
-                    for (i, &t) in self.spec.targets.iter().enumerate() {
-                        if t != Target::Speed {
-                            let scale = self.target_scale;
-                            p.channel_mut(i)
-                                .iter_mut()
-                                .for_each(|v| *v = scale.unscale(*v));
-                        }
-                    }
-                }
-                asm.add(*w, &p)?;
-            }
-        }
-        let coverage = asm.coverage();
-        let full = asm.finish();
-        Ok((
-            full.window(0, 0, semantics.width(), semantics.height()),
-            coverage,
-        ))
-    }
-
-    /// Physical units from [`MapPredictor::assemble`]'s output: distributions
-    /// summing to 1 (a softmax of the log-intensities plus the prior's
-    /// `offset`, under the Poisson objective), speed in m/s.
-    fn finish(&self, raw: Layers, offset: Option<&Layers>) -> Vec<Grid> {
-        self.spec
-            .targets
-            .iter()
-            .enumerate()
-            .map(|(i, &t)| {
-                let mut g = raw.channel_grid(i);
-                if t == Target::Speed {
-                    g.data_mut().iter_mut().for_each(|v| *v *= SPEED_SCALE_MPS);
-                    return g;
-                }
-                if let Objective::Poisson { .. } = self.objective {
-                    let mut z: Vec<f64> = g.data().iter().map(|&v| v as f64).collect();
-                    if let Some(o) = offset {
-                        for (z, &o) in z.iter_mut().zip(o.channel(i)) {
-                            *z += o as f64;
-                        }
-                    }
-                    let q = crate::baselines::loglinear::softmax(&z);
-                    for (v, q) in g.data_mut().iter_mut().zip(q) {
-                        *v = q as f32;
-                    }
-                }
-                g.normalize_sum();
-                g
-            })
-            .collect()
-    }
-}
-
-/// A trained model ready to predict.
-pub struct Predictor {
-    pub spec: ModelSpec,
-    pub net: Network,
-    /// Crop side the model was trained on.
-    pub crop_size: usize,
-    /// How the training targets were scaled (predictions are mapped back).
-    pub target_scale: TargetScale,
-    pub objective: Objective,
-    /// The fitted priors the network corrects, one per target (or none).
-    pub priors: Vec<NetworkPrior>,
-    device: Device,
-}
-
-impl Predictor {
-    /// A predictor for a network already in memory (e.g. freshly built, for
-    /// benchmarks); `net` should be on `device` and in validation mode, its
-    /// outputs on the default (max) target scale.
-    pub fn new(spec: ModelSpec, net: Network, crop_size: usize, device: Device) -> Self {
-        Self {
-            spec,
-            net,
-            crop_size,
-            target_scale: TargetScale::Max,
-            objective: Objective::Paper,
-            priors: Vec::new(),
-            device,
-        }
-    }
-
-    /// Loads the best (or, with `last`, the latest) weights of a run.
-    pub fn load(run_dir: &Path, last: bool, device: Device) -> Result<Self> {
-        let config_path = run_dir.join("config.json");
-        if !config_path.exists() {
-            return Err(TrainError::Run {
-                path: config_path,
-                message: "not found: is this a run directory (made by `semapp train`)?".into(),
-            });
-        }
-        let config: TrainConfig = read_json(&config_path)?;
-        let file = if last { "last.bpk" } else { "best.bpk" };
-        let path = run_dir.join(file);
-        if !path.exists() {
-            return Err(TrainError::Run {
-                path,
-                message: "no weights yet (has an epoch finished?)".into(),
-            });
-        }
-        let priors = if config.objective.prior().is_some() {
-            read_json(&run_dir.join(PRIOR_FILE))?
-        } else {
-            Vec::new()
-        };
-        let net = Network::load(&config.model, &path, &device)?.valid();
-        Ok(Self {
-            spec: config.model,
-            net,
-            crop_size: config.crops.size,
-            target_scale: config.target_scale,
-            objective: config.objective,
-            priors,
-            device,
-        })
-    }
-
-    /// Predicts `[targets, S, S]` for each crop: the paper's activations,
-    /// or under the Poisson objective the log-intensity correction `f(x)`
-    /// (without the prior's log-intensity, which depends on the whole map).
-    pub fn predict_crops(&self, crops: &[&Layers], mask_ratio: f64, seed: u64) -> Vec<Layers> {
-        if crops.is_empty() {
-            return Vec::new();
-        }
-        let x = batch_tensor(crops, &self.device);
-        let mask = match (&self.net, mask_ratio > 0.0) {
-            (Network::Vit(v), true) => Some(PatchMask::random(
-                crops.len(),
-                v.num_patches(),
-                mask_ratio,
-                &mut mask_rng(seed),
-            )),
-            _ => None,
-        };
-        unbatch(output(&self.net, self.objective, x, mask.as_ref(), None))
-    }
-
-    fn map_predictor(&self) -> MapPredictor<'_> {
-        MapPredictor {
-            net: &self.net,
-            spec: &self.spec,
-            objective: self.objective,
-            target_scale: self.target_scale,
-            device: &self.device,
-        }
-    }
-
-    /// Whole-map prediction from semantics alone: every window's
-    /// prediction, averaged over overlaps, then mapped back to physical
-    /// units (distributions normalised to sum 1, speed in m/s). Returns one
-    /// grid per target and the coverage. A run that corrects a prior needs
-    /// the whole scene: use [`Predictor::predict_scene`].
-    pub fn predict_map(
-        &self,
-        semantics: &Layers,
-        windows: &[CropWindow],
-        batch: usize,
-    ) -> Result<(Vec<Grid>, f64)> {
-        if !self.priors.is_empty() {
-            return Err(TrainError::Setup(
-                "this run corrects a prior, which needs the scene's cell size: predict a scene"
-                    .into(),
-            ));
-        }
-        let map = self.map_predictor();
-        let (raw, coverage) = map.assemble(semantics, windows, batch)?;
-        Ok((map.finish(raw, None), coverage))
-    }
-
-    /// Whole-map prediction of a scene, with the run's prior when it has one
-    /// (the prior was fitted on the run's training maps; the scene's own
-    /// ground truth is never read).
-    pub fn predict_scene(
-        &self,
-        scene: &Scene,
-        windows: &[CropWindow],
-        batch: usize,
-    ) -> Result<(Vec<Grid>, f64)> {
-        let map = self.map_predictor();
-        let (raw, coverage) = map.assemble(&scene.semantics, windows, batch)?;
-        let offset = if self.priors.is_empty() {
-            None
-        } else {
-            Some(prior_offsets(&self.priors, scene)?)
-        };
-        Ok((map.finish(raw, offset.as_ref()), coverage))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The Poisson loss is smallest at `exp(z) = y` cell by cell (so its
-    /// softmax over a map is the normalised target: KL 0), and keeps
-    /// pushing `z` down where nobody walked.
-    #[test]
-    fn poisson_loss_optimum_is_the_target() {
-        let device = Device::flex();
-        let y = [0.5f32, 2.0, 1.5, 0.0];
-        let t =
-            |v: &[f32]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 1, 2, 2]), &device);
-        let at = |z: &[f32]| poisson_loss(t(z), t(&y)).into_scalar::<f32>();
-        let best = [0.5f32.ln(), 2.0f32.ln(), 1.5f32.ln(), -8.0];
-        let l0 = at(&best);
-        for cell in 0..3 {
-            for d in [-0.05f32, 0.05] {
-                let mut z = best;
-                z[cell] += d;
-                assert!(at(&z) > l0, "cell {cell} step {d}");
-            }
-        }
-        let mut lower = best;
-        lower[3] = -9.0;
-        assert!(at(&lower) < l0);
-        // By hand: mean of exp(z) - y z over the four cells.
-        let z = [0.0f32, 1.0, -1.0, 0.5];
-        let want: f32 = z.iter().zip(&y).map(|(z, y)| z.exp() - y * z).sum::<f32>() / 4.0;
-        assert!((at(&z) - want).abs() < 1e-6);
-        // The softmax of the optimum is the normalised target.
-        let q = crate::baselines::loglinear::softmax(&best.map(|v| v as f64));
-        for (q, y) in q.iter().zip(y) {
-            assert!((q - y as f64 / 4.0).abs() < 1e-3, "{q} vs {y}");
-        }
-    }
-
-    #[test]
-    fn target_scales_by_hand_and_sqrt_round_trips() {
-        let g = Grid::from_vec(2, 2, vec![0.0, 0.1, 0.4, 0.5]).unwrap();
-        let mean = scale_target(&g, Target::Occupancy, TargetScale::Mean);
-        assert_eq!(mean.data(), &[0.0, 0.4, 1.6, 2.0]);
-        let max = scale_target(&g, Target::Occupancy, TargetScale::Max);
-        assert_eq!(max.data(), &[0.0, 0.2, 0.8, 1.0]);
-        let sum = scale_target(&g, Target::Occupancy, TargetScale::Sum);
-        assert!((sum.sum() - 1.0).abs() < 1e-6);
-        let sqrt = scale_target(&g, Target::Occupancy, TargetScale::SqrtMax);
-        assert!((sqrt.data()[1] - 0.2f32.sqrt()).abs() < 1e-6);
-        for (a, b) in sqrt.data().iter().zip(max.data()) {
-            assert!((TargetScale::SqrtMax.unscale(*a) - b).abs() < 1e-6);
-        }
-        // Speed keeps its own scale whatever the distribution scale.
-        let speed = Grid::from_vec(1, 1, vec![1.5]).unwrap();
-        let s = scale_target(&speed, Target::Speed, TargetScale::SqrtMax);
-        assert_eq!(s.data(), &[0.5]);
-    }
+    Ok(fsio::rename(&tmp, &path)?)
 }

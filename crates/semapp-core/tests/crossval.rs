@@ -12,7 +12,8 @@ use semapp_core::eval::crossval::{
     GroundDistanceName, GroupBy, Method,
 };
 use semapp_core::eval::report::INFO_GAIN;
-use semapp_core::train::{Recipe, Selection, TargetScale, TrainObserver};
+use semapp_core::objective::TargetScale;
+use semapp_core::train::{Recipe, Selection, TrainObserver};
 
 /// Training seeds burn's process-wide random generator: tests that train
 /// must not run at the same time, or they draw from each other's streams.

@@ -11,9 +11,9 @@ use semapp_core::crops::{sliding_windows, CropSampler, Symmetry};
 use semapp_core::dataset::Scene;
 use semapp_core::dataset::Target;
 use semapp_core::models::{ModelKind, ModelSpec};
-use semapp_core::train::{
-    Objective, Predictor, Recipe, Selection, Silent, TargetScale, TrainConfig, Trainer,
-};
+use semapp_core::objective::{Objective, TargetScale};
+use semapp_core::predict::Predictor;
+use semapp_core::train::{Recipe, Selection, Silent, TrainConfig, Trainer};
 
 /// The largest absolute difference between two equally long grids.
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {

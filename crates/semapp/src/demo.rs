@@ -94,7 +94,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let manifest = crate::simulate::simulate(&cfg, &sim_dir)?;
     let tracks: usize = manifest.scenes.iter().map(|s| s.tracks).sum();
     let dataset = args.out.join("dataset");
-    crate::simulate::import(&sim_dir, &dataset, &ImportOptions::default())?;
+    // The demo's dataset is its own output, regenerated identically on a rerun.
+    crate::simulate::import(&sim_dir, &dataset, &ImportOptions::default(), true)?;
     println!(
         "    {tracks} tracks; imported at 0.4 m per cell -> {}",
         dataset.display()

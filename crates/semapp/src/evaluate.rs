@@ -13,7 +13,7 @@ use semapp_core::eval::crossval::{
     run_crossval, CrossvalConfig, CrossvalObserver, GroundDistanceName, GroupBy, Method,
 };
 use semapp_core::eval::report::{summary_table_header, MapResult};
-use semapp_core::models::{device_by_name, ModelKind};
+use semapp_core::models::ModelKind;
 
 #[derive(Subcommand)]
 pub enum EvalCommand {
@@ -153,11 +153,11 @@ fn ablation(a: &AblationArgs) -> Result<()> {
     let start = Instant::now();
     for v in &values {
         let mut c = a.base.clone();
-        let parse_err = |what: &str| anyhow::anyhow!("--values {v}: not a valid {what}");
+        let bad = |e: String| anyhow::anyhow!("--values: {e}");
         match a.vary.as_str() {
-            "patch" => c.flags.patch = v.parse().map_err(|_| parse_err("patch size"))?,
-            "crop-size" => c.flags.crop_size = v.parse().map_err(|_| parse_err("crop size"))?,
-            "mask-ratio" => c.flags.mask_ratio = v.parse().map_err(|_| parse_err("mask ratio"))?,
+            "patch" => c.flags.patch = crate::learn::patch_side(v).map_err(bad)?,
+            "crop-size" => c.flags.crop_size = crate::learn::crop_side(v).map_err(bad)?,
+            "mask-ratio" => c.flags.mask_ratio = crate::learn::mask_ratio(v).map_err(bad)?,
             "preset" => {
                 c.models = list(&c.models)
                     .iter()
@@ -223,7 +223,7 @@ fn loglinear_config(a: &CrossvalArgs) -> Result<LogLinearConfig> {
 }
 
 pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::CrossvalReport> {
-    let device = device_by_name(&a.flags.device)?;
+    let device = a.flags.device.device()?;
     let names = list_scenes(&a.data)?;
     let scenes: Vec<Scene> = names
         .iter()
@@ -260,7 +260,7 @@ pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::Cr
         crops: f.sampler(),
         symmetries: f.symmetries()?,
         val_crops_per_scene: f.val_crops,
-        target_scale: f.target_scale()?,
+        target_scale: f.target_scale(),
         stride: a.stride.unwrap_or((f.crop_size / 4).max(1)),
         ground: if a.euclidean {
             GroundDistanceName::Euclidean
@@ -272,7 +272,7 @@ pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::Cr
             .display()
             .to_string(),
         group_by: a.group_by,
-        selection: f.selection()?,
+        selection: f.selection(),
         loglinear: loglinear_config(a)?,
     };
     let progress = BarObserver::new();

@@ -9,9 +9,9 @@ use clap::Args;
 use semapp_core::crops::{training_crops, CropSampler, Symmetry};
 use semapp_core::dataset::{Scene, Target};
 use semapp_core::eval::uniform_walkable_prior;
-use semapp_core::export::render_scene;
 use semapp_core::import::{import_map, ImportOptions, MapSource, TrackSource};
 use semapp_core::metrics::{score, GroundDistance};
+use semapp_core::rendering::render_scene;
 use semapp_core::semantics::{ClassSet, LabelMap};
 
 const FILES: [(&str, &[u8]); 4] = [
@@ -64,7 +64,8 @@ pub fn run(args: ExampleArgs) -> Result<()> {
     println!("1/4 import: semantic map + tracks.csv -> dataset");
     let scene = import_map(&src, &opts)?;
     let dataset = args.out.join("dataset");
-    crate::write_dataset(&dataset, std::slice::from_ref(&scene))?;
+    // The example's dataset is its own output: a rerun replaces it.
+    crate::write_dataset(&dataset, std::slice::from_ref(&scene), true)?;
     let scene = Scene::read(&dataset.join(&scene.meta.name))?;
     let m = &scene.meta;
     println!(

@@ -9,9 +9,9 @@ use serde_json::json;
 use semapp_core::crops::Crop;
 use semapp_core::dataset::{list_scenes, read_npy, write_npy, Scene, Target};
 use semapp_core::eval::uniform_walkable_prior;
-use semapp_core::export::render_scene;
 use semapp_core::grid::Grid;
 use semapp_core::metrics::{score, GroundDistance};
+use semapp_core::rendering::render_scene;
 
 #[derive(Args)]
 pub struct InspectArgs {

@@ -12,16 +12,15 @@ use rand::SeedableRng;
 use semapp_core::baselines::LogLinearConfig;
 use semapp_core::crops::{random_windows, sliding_windows, CropSampler, Symmetry};
 use semapp_core::dataset::{list_scenes, write_npy, Scene, Target};
-use semapp_core::export::{render_comparison, render_heatmap};
 use semapp_core::grid::Grid;
 use semapp_core::import::{import_map, ImportOptions, MapSource};
 use semapp_core::metrics::{score, GroundDistance};
 use semapp_core::models::{device_by_name, ModelKind, ModelSpec};
+use semapp_core::objective::{Objective, TargetScale};
+use semapp_core::predict::Predictor;
+use semapp_core::rendering::{render_comparison, render_heatmap};
 use semapp_core::semantics::ClassSet;
-use semapp_core::train::{
-    EpochRecord, Objective, Predictor, Recipe, Selection, TargetScale, TrainConfig, TrainObserver,
-    Trainer,
-};
+use semapp_core::train::{EpochRecord, Recipe, Selection, TrainConfig, TrainObserver, Trainer};
 
 #[derive(Args)]
 #[command(
@@ -82,58 +81,143 @@ pub struct TrainingFlags {
     #[arg(long)]
     pub paper: bool,
     /// Maximum epochs (CPU default 12, --paper 100).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     pub epochs: Option<usize>,
     /// Maximum epochs of the CNN (semapp), if different: on a CPU one CNN-31
     /// step costs about ten tiny-ViT steps.
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     pub cnn_epochs: Option<usize>,
     /// Crops per optimiser step (default 32).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     pub batch: Option<usize>,
     /// Windows per training scene (each gives one sample per symmetry).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     pub crops_per_scene: Option<usize>,
     /// Windows per validation scene.
     #[arg(long, default_value_t = 16)]
     pub val_crops: usize,
-    /// Crop side in cells.
-    #[arg(long, default_value_t = 64)]
+    /// Crop side in cells (a multiple of the patch side, at least 8).
+    #[arg(long, default_value_t = 64, value_parser = crop_side)]
     pub crop_size: usize,
-    /// ViT patch side in cells (4, 8, 16, 32).
-    #[arg(long, default_value_t = 8)]
+    /// ViT patch side in cells.
+    #[arg(long, default_value_t = 8, value_parser = patch_side)]
     pub patch: usize,
-    /// Fraction of patches masked while training mae-semapp2.
-    #[arg(long, default_value_t = 0.75)]
+    /// Fraction of patches masked while training mae-semapp2 (0 <= r < 1).
+    #[arg(long, default_value_t = 0.75, value_parser = mask_ratio)]
     pub mask_ratio: f64,
     /// "paper" (identity, 3 rotations, 2 flips), "all", "none", or a list.
     #[arg(long, default_value = "paper")]
     pub symmetries: String,
     /// Base learning rate (absolute = base x batch / 256 for the ViTs).
-    #[arg(long)]
+    #[arg(long, value_parser = positive)]
     pub lr: Option<f64>,
     /// Warm-up epochs of the ViTs' learning rate (CPU default 2, --paper 20).
-    #[arg(long)]
+    #[arg(long, value_parser = non_negative)]
     pub warmup: Option<f64>,
     /// Stop after this many epochs without a better validation loss (CPU 5, --paper 15; 0: never).
     #[arg(long)]
     pub patience: Option<usize>,
-    /// Training targets of the paper's objective: "max" (each map / its maximum), "sum" (sums
-    /// to 1, the paper's ViT) or "sqrt" (square root of max-scaled; predictions squared back: a
-    /// Hellinger loss). The Poisson objective always scales each map to mean 1.
-    #[arg(long, default_value = "max")]
-    pub target_scale: String,
-    /// Best epoch and early stopping by "loss" (validation loss on fixed windows) or "kl"
-    /// (KL of whole-map predictions of the validation maps, the score; distributions only).
-    /// In `eval crossval` it applies to the Poisson-objective networks; the paper's keep "loss".
-    #[arg(long, default_value = "loss")]
-    pub select_by: String,
+    /// Training targets of the paper's objective. The Poisson objective always scales each
+    /// map to mean 1.
+    #[arg(long, value_enum, default_value_t = ScaleArg::Max)]
+    pub target_scale: ScaleArg,
+    /// Best epoch and early stopping by. In `eval crossval` it applies to the
+    /// Poisson-objective networks; the paper's keep "loss".
+    #[arg(long, value_enum, default_value_t = SelectBy::Loss)]
+    pub select_by: SelectBy,
     /// Seed of the split, crops, initialisation, shuffling and masks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// flex (CPU), wgpu, cuda or auto.
-    #[arg(long, default_value = "flex")]
-    pub device: String,
+    /// Where the network runs.
+    #[arg(long, value_enum, default_value_t = DeviceArg::Flex)]
+    pub device: DeviceArg,
+}
+
+/// `--target-scale`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScaleArg {
+    /// Each map divided by its maximum.
+    Max,
+    /// Each map summing to 1 (the paper's ViT).
+    Sum,
+    /// Square root of the max-scaled map, predictions squared back (a Hellinger loss).
+    Sqrt,
+}
+
+/// `--select-by`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SelectBy {
+    /// Validation loss on fixed windows.
+    Loss,
+    /// KL of whole-map predictions of the validation maps, the score (distributions only).
+    Kl,
+}
+
+/// `--device`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DeviceArg {
+    /// burn's CPU backend.
+    Flex,
+    /// Vulkan / Metal / DX12 (a build with --features wgpu).
+    Wgpu,
+    /// NVIDIA CUDA (a build with --features cuda).
+    Cuda,
+    /// The best backend this build has.
+    Auto,
+}
+
+impl DeviceArg {
+    pub fn device(self) -> Result<semapp_core::models::Device> {
+        let name = match self {
+            DeviceArg::Flex => "flex",
+            DeviceArg::Wgpu => "wgpu",
+            DeviceArg::Cuda => "cuda",
+            DeviceArg::Auto => "auto",
+        };
+        Ok(device_by_name(name)?)
+    }
+}
+
+fn at_least_one(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!("\"{s}\" is not a whole number of at least 1")),
+    }
+}
+
+pub(crate) fn crop_side(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if n >= 8 => Ok(n),
+        _ => Err(format!("\"{s}\" is not a crop side of at least 8 cells")),
+    }
+}
+
+pub(crate) fn patch_side(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n @ (4 | 8 | 16 | 32)) => Ok(n),
+        _ => Err(format!("\"{s}\" is not a patch side: use 4, 8, 16 or 32")),
+    }
+}
+
+pub(crate) fn mask_ratio(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(r) if (0.0..1.0).contains(&r) => Ok(r),
+        _ => Err(format!("\"{s}\" is not a mask ratio in [0, 1)")),
+    }
+}
+
+fn positive(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v.is_finite() => Ok(v),
+        _ => Err(format!("\"{s}\" is not a positive number")),
+    }
+}
+
+fn non_negative(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v >= 0.0 && v.is_finite() => Ok(v),
+        _ => Err(format!("\"{s}\" is not a non-negative number")),
+    }
 }
 
 impl TrainingFlags {
@@ -180,20 +264,18 @@ impl TrainingFlags {
         Ok(Symmetry::parse_list(&self.symmetries)?)
     }
 
-    pub fn selection(&self) -> Result<Selection> {
-        match self.select_by.as_str() {
-            "loss" => Ok(Selection::ValLoss),
-            "kl" => Ok(Selection::ValKl),
-            other => bail!("--select-by {other}: use loss or kl"),
+    pub fn selection(&self) -> Selection {
+        match self.select_by {
+            SelectBy::Loss => Selection::ValLoss,
+            SelectBy::Kl => Selection::ValKl,
         }
     }
 
-    pub fn target_scale(&self) -> Result<TargetScale> {
-        match self.target_scale.as_str() {
-            "max" => Ok(TargetScale::Max),
-            "sum" => Ok(TargetScale::Sum),
-            "sqrt" => Ok(TargetScale::SqrtMax),
-            other => bail!("--target-scale {other}: use max, sum or sqrt"),
+    pub fn target_scale(&self) -> TargetScale {
+        match self.target_scale {
+            ScaleArg::Max => TargetScale::Max,
+            ScaleArg::Sum => TargetScale::Sum,
+            ScaleArg::Sqrt => TargetScale::SqrtMax,
         }
     }
 }
@@ -237,9 +319,11 @@ pub struct PredictArgs {
     /// Use the last epoch's weights instead of the best.
     #[arg(long)]
     pub last: bool,
-    #[arg(long, default_value = "flex")]
-    pub device: String,
-    #[arg(long, default_value_t = 4)]
+    /// Where the network runs.
+    #[arg(long, value_enum, default_value_t = DeviceArg::Flex)]
+    pub device: DeviceArg,
+    /// Pixels per cell of the pictures.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub px_per_cell: u32,
 }
 
@@ -302,7 +386,7 @@ impl TrainObserver for BarObserver {
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
-    let device = device_by_name(&args.flags.device)?;
+    let device = args.flags.device.device()?;
     let observer = BarObserver::new();
     if let Some(dir) = &args.resume {
         let trainer = Trainer::open(dir, device)?;
@@ -404,7 +488,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let target_scale = if poisson {
         TargetScale::Mean
     } else {
-        args.flags.target_scale()?
+        args.flags.target_scale()
     };
     let mut crops = args.flags.sampler();
     if poisson {
@@ -426,7 +510,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             .display()
             .to_string(),
         objective,
-        selection: args.flags.selection()?,
+        selection: args.flags.selection(),
         val_stride: (args.flags.crop_size / 4).max(1),
         loglinear: LogLinearConfig::default(),
     };
@@ -466,7 +550,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
 }
 
 pub fn predict(args: PredictArgs) -> Result<()> {
-    let device = device_by_name(&args.device)?;
+    let device = args.device.device()?;
     let predictor = Predictor::load(&args.run, args.last, device)?;
     let scene = match (&args.data, &args.scene, &args.map) {
         (Some(d), Some(s), _) => Scene::read(&d.join(s))?,

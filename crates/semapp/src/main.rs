@@ -150,9 +150,13 @@ enum ImportCommand {
 /// Options shared by every importer.
 #[derive(Args, Clone)]
 struct CommonImport {
-    /// Dataset directory to write (created if needed; scenes of the same name are replaced).
+    /// Dataset directory to write (created if needed).
     #[arg(long)]
     out: PathBuf,
+    /// Replace scenes of the same name already in --out (otherwise the import
+    /// refuses and writes nothing).
+    #[arg(long)]
+    overwrite: bool,
     /// Cell size in metres.
     #[arg(long, default_value_t = 0.4)]
     cell_m: f64,
@@ -289,10 +293,12 @@ fn with_import_bar<T>(run: impl FnOnce(&(dyn Fn(&str, usize) + Sync)) -> T) -> T
     result
 }
 
-/// Stages scenes and commits them all at once, so that an error leaves no partial dataset.
-pub(crate) fn write_dataset(out: &Path, scenes: &[Scene]) -> Result<()> {
+/// Stages scenes and commits them all at once, so that an error leaves no
+/// partial dataset; existing scenes of the same name are replaced only if `overwrite`.
+pub(crate) fn write_dataset(out: &Path, scenes: &[Scene], overwrite: bool) -> Result<()> {
     let mut w = DatasetWriter::create(out)
-        .with_context(|| format!("cannot create dataset {}", out.display()))?;
+        .with_context(|| format!("cannot create dataset {}", out.display()))?
+        .overwrite(overwrite);
     for s in scenes {
         w.add(s)
             .with_context(|| format!("cannot write scene {}", s.meta.name))?;
@@ -303,7 +309,7 @@ pub(crate) fn write_dataset(out: &Path, scenes: &[Scene]) -> Result<()> {
 }
 
 fn run_import(cmd: ImportCommand) -> Result<()> {
-    let (scenes, out) = match cmd {
+    let (scenes, out, overwrite) = match cmd {
         ImportCommand::Semapp2 {
             maps_dir,
             scales,
@@ -315,7 +321,7 @@ fn run_import(cmd: ImportCommand) -> Result<()> {
                     .with_context(|| {
                         format!("importing semapp2 maps from {}", maps_dir.display())
                     })?;
-            (scenes, common.out)
+            (scenes, common.out, common.overwrite)
         }
         ImportCommand::Sdd {
             sdd_dir,
@@ -328,11 +334,11 @@ fn run_import(cmd: ImportCommand) -> Result<()> {
                 import_sdd(&sdd_dir, &masks, &labels(&l), &opts, progress)
             })
             .with_context(|| format!("importing SDD from {}", sdd_dir.display()))?;
-            (scenes, common.out)
+            (scenes, common.out, common.overwrite)
         }
         ImportCommand::Sim { sim_dir, common } => {
             let scenes = simulate::import_scenes(&sim_dir, &common.options()?)?;
-            (scenes, common.out)
+            (scenes, common.out, common.overwrite)
         }
         ImportCommand::Map {
             map,
@@ -372,10 +378,10 @@ fn run_import(cmd: ImportCommand) -> Result<()> {
             };
             let scene = import_map(&src, &opts)
                 .with_context(|| format!("importing map {}", src.map.display()))?;
-            (vec![scene], common.out)
+            (vec![scene], common.out, common.overwrite)
         }
     };
-    write_dataset(&out, &scenes)?;
+    write_dataset(&out, &scenes, overwrite)?;
     let with_gt = scenes.iter().filter(|s| s.has_ground_truth()).count();
     println!(
         "wrote {} scene(s) ({} with ground truth) to {}",

@@ -53,6 +53,9 @@ pub struct SimArgs {
     /// Also import the scenes into this dataset (default import settings).
     #[arg(long)]
     pub import: Option<PathBuf>,
+    /// With --import: replace scenes of the same name already in that dataset.
+    #[arg(long, requires = "import")]
+    pub overwrite: bool,
 }
 
 fn weights(spec: &str, flag: &str) -> Result<PlaceWeights> {
@@ -123,10 +126,10 @@ pub fn import_scenes(dir: &Path, opts: &ImportOptions) -> Result<Vec<Scene>> {
         .with_context(|| format!("importing the simulation in {}", dir.display()))
 }
 
-/// Imports a simulation folder into a dataset.
-pub fn import(dir: &Path, dataset: &Path, opts: &ImportOptions) -> Result<usize> {
+/// Imports a simulation folder into a dataset (replacing scenes of the same name if `overwrite`).
+pub fn import(dir: &Path, dataset: &Path, opts: &ImportOptions, overwrite: bool) -> Result<usize> {
     let scenes = import_scenes(dir, opts)?;
-    crate::write_dataset(dataset, &scenes)?;
+    crate::write_dataset(dataset, &scenes, overwrite)?;
     Ok(scenes.len())
 }
 
@@ -149,7 +152,7 @@ pub fn run(args: SimArgs) -> Result<()> {
         args.out.display()
     );
     if let Some(ds) = &args.import {
-        let n = import(&args.out, ds, &ImportOptions::default())?;
+        let n = import(&args.out, ds, &ImportOptions::default(), args.overwrite)?;
         println!("imported {n} scene(s) into {}", ds.display());
     }
     Ok(())

@@ -367,6 +367,32 @@ fn sim_writes_importable_scenes_and_rejects_bad_settings() {
         "{}",
         text(&o)
     );
+    // Importing again into the same dataset refuses, names the scenes and
+    // writes nothing; --overwrite replaces them.
+    let d2 = tmp.path().join("d2");
+    let before = std::fs::metadata(d2.join("city-000/scene.toml"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    let o = semapp(&["import", "sim", s(&sim), "--out", s(&d2)]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("already holds scene(s) city-000, city-001"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(
+        std::fs::read_dir(&d2).unwrap().count(),
+        2,
+        "staging left behind"
+    );
+    let after = std::fs::metadata(d2.join("city-000/scene.toml"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert_eq!(before, after);
+    let o = semapp(&["import", "sim", s(&sim), "--out", s(&d2), "--overwrite"]);
+    assert!(o.status.success(), "{}", text(&o));
     let scales = std::fs::read_to_string(sim.join("estimated_scales.yaml")).unwrap();
     assert!(scales.contains("city-001:\n  video0:\n"), "{scales}");
     let o = semapp(&[
@@ -413,4 +439,33 @@ fn sim_writes_importable_scenes_and_rejects_bad_settings() {
     assert!(!o.status.success());
     assert!(text(&o).contains("not a simulation folder"), "{}", text(&o));
     assert!(data.join("city-000/occupancy.npy").is_file());
+}
+
+/// Out-of-range settings are refused by the argument parser, naming the
+/// flag, before any data is read or any run directory is made.
+#[test]
+fn bad_training_settings_are_refused_before_any_work() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let data = tmp.path().join("no-such-dataset");
+    for (flag, value, needle) in [
+        ("--batch", "0", "at least 1"),
+        ("--epochs", "0", "at least 1"),
+        ("--patch", "7", "use 4, 8, 16 or 32"),
+        ("--crop-size", "4", "at least 8"),
+        ("--mask-ratio", "1", "[0, 1)"),
+        ("--lr", "0", "positive"),
+        ("--target-scale", "mean", "possible values"),
+        ("--select-by", "val", "possible values"),
+        ("--device", "gpu", "possible values"),
+    ] {
+        let o = semapp(&["train", "--data", s(&data), "--out", s(&out), flag, value]);
+        assert!(!o.status.success(), "{flag} {value} was accepted");
+        let t = text(&o);
+        assert!(
+            t.contains(flag) && t.contains(needle),
+            "{flag} {value}: {t}"
+        );
+        assert!(!out.exists(), "{flag} {value}: a run directory was made");
+    }
 }

@@ -163,7 +163,7 @@ pub fn uniform_walkable_prior(scene: &Scene) -> Result<Grid, BaselineError> {
 }
 
 /// A baseline as the starting point of a network: the network predicts a
-/// correction to its log-intensity (see `train::Objective::Poisson`).
+/// correction to its log-intensity (see `objective::Objective::Poisson`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PriorKind {

@@ -22,23 +22,25 @@ use burn::prelude::Device;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
+pub use super::config::{
+    scene_of, CrossvalConfig, GroundDistanceName, GroupBy, Method, ParseMethodError,
+};
 use super::report::{CrossvalReport, MapResult, MetricRow};
 use crate::baselines::{
     mean_speed_prior, uniform_walkable_prior, BaselineError, ClassPrior, LogLinear,
-    LogLinearConfig, PriorKind,
 };
-use crate::crops::{scene_seed, sliding_windows, CropSampler, Symmetry};
+use crate::crops::{scene_seed, sliding_windows, CropSampler};
 use crate::dataset::{read_npy, write_npy, Scene, Target};
-use crate::export::{render_comparison, render_heatmap, render_semantics};
 use crate::grid::Grid;
-use crate::metrics::{score, speed_errors, GroundDistance, MetricsError};
+use crate::io::at as io;
+use crate::io::{read_json, write_json};
+use crate::metrics::{score, speed_errors, MetricsError};
 use crate::models::{ModelKind, ModelSpec};
-use crate::train::{
-    read_json, write_json, Objective, Predictor, Recipe, RunState, Selection, TargetScale,
-    TrainConfig, TrainError, TrainObserver, Trainer,
-};
+use crate::objective::{Objective, TargetScale};
+use crate::predict::{PredictError, Predictor};
+use crate::rendering::{render_comparison, render_heatmap, render_semantics};
+use crate::train::{RunState, Selection, TrainConfig, TrainError, TrainObserver, Trainer};
 
 #[derive(Debug, thiserror::Error)]
 pub enum CrossvalError {
@@ -47,6 +49,8 @@ pub enum CrossvalError {
     #[error(transparent)]
     Train(#[from] TrainError),
     #[error(transparent)]
+    Predict(#[from] PredictError),
+    #[error(transparent)]
     Metrics(#[from] MetricsError),
     #[error(transparent)]
     Models(#[from] crate::models::ModelsError),
@@ -54,11 +58,10 @@ pub enum CrossvalError {
     Dataset(#[from] crate::dataset::DatasetError),
     #[error(transparent)]
     Crops(#[from] crate::crops::CropsError),
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+    #[error(transparent)]
+    Method(#[from] ParseMethodError),
     #[error("{path}: {message}")]
     Invalid { path: PathBuf, message: String },
     #[error("cross-validation setup: {0}")]
@@ -67,201 +70,10 @@ pub enum CrossvalError {
 
 type Result<T> = std::result::Result<T, CrossvalError>;
 
-/// A method under evaluation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", tag = "type")]
-pub enum Method {
-    Network {
-        kind: ModelKind,
-        preset: String,
-        mask_ratio: f64,
-        /// What it is trained against (the paper's loss by default).
-        #[serde(default)]
-        objective: Objective,
-    },
-    /// Uniform prior over walkable cells.
-    Uniform,
-    /// Per-class mean density from the training maps.
-    ClassPrior,
-    /// The log-linear model of multi-scale class context (ridge regression for speed).
-    LogLinear,
-}
-
-impl Method {
-    /// `semapp2[:preset][/objective]`, `mae-semapp2[:preset][/objective]`,
-    /// `semapp[:preset][/objective]`, `uniform`, `class-prior`, `log-linear`.
-    /// Objectives: `paper` (the default), `poisson`, `poisson+class-prior`,
-    /// `poisson+log-linear` (see [`Objective`]).
-    pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self> {
-        let (spec, objective) = match spec.split_once('/') {
-            Some((s, o)) => (s, o.parse().map_err(CrossvalError::Setup)?),
-            None => (spec, Objective::Paper),
-        };
-        let (name, preset) = spec.split_once(':').unwrap_or((spec, ""));
-        match name {
-            "uniform" => Ok(Method::Uniform),
-            "class-prior" => Ok(Method::ClassPrior),
-            "log-linear" => Ok(Method::LogLinear),
-            other => {
-                let kind = ModelKind::parse(other)?;
-                let preset = if preset.is_empty() {
-                    if kind == ModelKind::Semapp {
-                        "cnn31"
-                    } else {
-                        "tiny"
-                    }
-                    .to_string()
-                } else {
-                    preset.to_string()
-                };
-                Ok(Method::Network {
-                    kind,
-                    preset,
-                    mask_ratio: if kind == ModelKind::MaeSemapp2 {
-                        mask_ratio
-                    } else {
-                        0.0
-                    },
-                    objective,
-                })
-            }
-        }
-    }
-
-    /// Name used in file names and tables.
-    pub fn label(&self) -> String {
-        match self {
-            Method::Uniform => "uniform".into(),
-            Method::ClassPrior => "class-prior".into(),
-            Method::LogLinear => "log-linear".into(),
-            Method::Network {
-                kind,
-                preset,
-                mask_ratio,
-                objective,
-            } => {
-                let base = match kind {
-                    ModelKind::MaeSemapp2 => {
-                        format!(
-                            "{kind}-{preset}-m{:02}",
-                            (mask_ratio * 100.0).round() as u32
-                        )
-                    }
-                    _ => format!("{kind}-{preset}"),
-                };
-                match objective {
-                    Objective::Paper => base,
-                    Objective::Poisson { prior: None } => format!("{base}-poisson"),
-                    Objective::Poisson {
-                        prior: Some(PriorKind::ClassPrior),
-                    } => format!("{base}-poisson-cp"),
-                    Objective::Poisson {
-                        prior: Some(PriorKind::LogLinear),
-                    } => format!("{base}-poisson-ll"),
-                }
-            }
-        }
-    }
-}
-
-/// Everything a cross-validation depends on (saved as `crossval.json`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CrossvalConfig {
-    pub methods: Vec<Method>,
-    pub target: Target,
-    /// Test maps, one fold each.
-    pub folds: Vec<String>,
-    /// Validation maps per fold, drawn by seed from the non-test maps.
-    pub val_count: usize,
-    pub seed: u64,
-    pub crop_size: usize,
-    pub patch: usize,
-    pub vit_recipe: Recipe,
-    pub cnn_recipe: Recipe,
-    pub crops: CropSampler,
-    pub symmetries: Vec<Symmetry>,
-    pub val_crops_per_scene: usize,
-    pub target_scale: TargetScale,
-    /// Sliding-window stride for whole-map prediction.
-    pub stride: usize,
-    pub ground: GroundDistanceName,
-    pub dataset: String,
-    /// Which maps a fold keeps out of training besides its test map.
-    #[serde(default)]
-    pub group_by: GroupBy,
-    /// The log-linear baseline's features and penalty (also the networks'
-    /// prior when they use it).
-    #[serde(default)]
-    pub loglinear: LogLinearConfig,
-    /// How networks trained with the Poisson objective pick their best
-    /// epoch (networks with the paper's objective follow the paper: by
-    /// validation loss).
-    #[serde(default)]
-    pub selection: Selection,
-}
-
-/// The unit a fold leaves out.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GroupBy {
-    /// Only the test map (the paper's leave-one-map-out).
-    #[default]
-    Map,
-    /// The test map and every other map of the same scene ([`scene_of`]).
-    Scene,
-}
-
-impl std::str::FromStr for GroupBy {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "map" => Ok(GroupBy::Map),
-            "scene" => Ok(GroupBy::Scene),
-            other => Err(format!("unknown grouping \"{other}\": use map or scene")),
-        }
-    }
-}
-
-/// The place a map shows: its name without the trailing video number
-/// (`stanford_coupa3` and `stanford_coupa0` are both `stanford_coupa`;
-/// a name without digits is its own place).
-pub fn scene_of(map: &str) -> &str {
-    let stem = map.trim_end_matches(|c: char| c.is_ascii_digit());
-    if stem.is_empty() {
-        map
-    } else {
-        stem
-    }
-}
-
-/// Serializable ground distance.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GroundDistanceName {
-    Manhattan,
-    Euclidean,
-}
-
-impl From<GroundDistanceName> for GroundDistance {
-    fn from(g: GroundDistanceName) -> Self {
-        match g {
-            GroundDistanceName::Manhattan => GroundDistance::Manhattan,
-            GroundDistanceName::Euclidean => GroundDistance::Euclidean,
-        }
-    }
-}
-
 /// Progress of a cross-validation.
 pub trait CrossvalObserver: TrainObserver {
     fn on_task(&self, _fold: usize, _folds: usize, _test: &str, _method: &str, _resumed: bool) {}
     fn on_result(&self, _result: &MapResult) {}
-}
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CrossvalError + '_ {
-    move |source| CrossvalError::Io {
-        path: path.to_owned(),
-        source,
-    }
 }
 
 /// The split of one fold: the same for every method.

@@ -2,6 +2,7 @@
 //! paired statistics and reports. The baselines themselves live in
 //! [`crate::baselines`].
 
+pub mod config;
 pub mod crossval;
 pub mod report;
 pub mod stats;

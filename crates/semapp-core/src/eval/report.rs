@@ -27,7 +27,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use super::crossval::CrossvalConfig;
+use super::config::CrossvalConfig;
 use super::stats::{summarize, wilcoxon_signed_rank, Summary};
 use crate::dataset::Target;
 use crate::metrics::{Scores, SpeedErrors};

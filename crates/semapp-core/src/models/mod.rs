@@ -3,13 +3,7 @@
 //! tensor API; the backend is the runtime [`Device`] (flex on CPU by
 //! default, wgpu or CUDA with the matching features).
 
-pub mod attention;
 pub mod densenet;
-mod extension;
-pub mod gelu;
-pub mod layer_norm;
-pub mod linear;
-pub mod residual;
 pub mod vit;
 
 use std::path::Path;
@@ -21,6 +15,8 @@ use serde::{Deserialize, Serialize};
 use crate::dataset::Target;
 use crate::grid::Layers;
 
+/// The runtime backend device every network and tensor lives on.
+pub use burn::prelude::Device;
 pub use densenet::{DenseNet, DenseNetConfig, DenseNetPreset};
 pub use vit::{PatchMask, Vit, VitConfig, VitPreset};
 
@@ -232,7 +228,7 @@ impl Network {
     }
 
     /// The unbounded output before the paper's activation, `[B, targets, S,
-    /// S]`: a log-intensity (see `train::Objective::Poisson`).
+    /// S]`: a log-intensity (see `objective::Objective::Poisson`).
     pub fn log_intensity(&self, x: Tensor<4>, mask: Option<&PatchMask>) -> Tensor<4> {
         match self {
             Network::Vit(v) => v.log_intensity(x, mask),

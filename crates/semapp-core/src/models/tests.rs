@@ -3,7 +3,8 @@ use burn::tensor::Distribution;
 
 use super::vit::{mask_rng, patchify, sincos_2d, unpatchify};
 use super::*;
-use crate::train::{learning_rate, loss, Recipe};
+use crate::objective::loss;
+use crate::train::{learning_rate, Recipe};
 
 fn device() -> Device {
     Device::flex()

@@ -19,12 +19,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::attention::attention;
-use super::gelu::gelu;
-use super::layer_norm::layer_norm;
-use super::linear::{apply_linear, linear_layer};
-use super::residual::residual_add;
 use super::ModelsError;
+use crate::kernels::attention::attention;
+use crate::kernels::gelu::gelu;
+use crate::kernels::layer_norm::layer_norm;
+use crate::kernels::linear::{apply_linear, linear_layer};
+use crate::kernels::residual::residual_add;
 
 /// LayerNorm epsilon of every norm (MAE's `partial(nn.LayerNorm, eps=1e-6)`).
 const LN_EPS: f64 = 1e-6;

@@ -20,16 +20,14 @@ pub use walk::{simulate_pedestrians, Behaviour, PlaceWeights, WalkStats};
 
 use crate::dataset::Scene;
 use crate::import::{import_map, ImportError, ImportOptions, MapSource, TrackSource};
+use crate::io::at as io;
 use crate::semantics::{ClassSet, SHADED_AREA};
 use crate::tracks::TrackSet;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
     #[error("{path}: cannot write image: {source}")]
     Image {
         path: PathBuf,
@@ -44,13 +42,6 @@ pub enum SimError {
 }
 
 type Result<T> = std::result::Result<T, SimError>;
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SimError + '_ {
-    move |source| SimError::Io {
-        path: path.to_owned(),
-        source,
-    }
-}
 
 /// Everything that defines a synthetic dataset.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,11 +1,11 @@
 //! Exact (erf) GELU with a fast CPU kernel, through burn's backend extension.
 //!
 //! burn's flex backend evaluates GELU one element at a time with libm's
-//! scalar `erff` on one thread: 12.8 ms for the 1.6M activations of one
-//! semapp2-tiny MLP, against 0.6 ms in PyTorch, and it is the largest single
-//! cost after the matrix products (docs/performance.md). On flex this module
-//! evaluates `0.5 x (1 + erf(x / sqrt 2))` in loops the compiler vectorises,
-//! split over the rayon pool, forward and backward: the forward with a
+//! scalar `erff` on one thread, many times slower than PyTorch's vectorised
+//! kernel, which makes it the largest single cost after the matrix products
+//! (docs/performance.md). On flex this module evaluates
+//! `0.5 x (1 + erf(x / sqrt 2))` in loops the compiler vectorises, split
+//! over the rayon pool, forward and backward: the forward with a
 //! rational fit of erf without exp ([`erf_of_scaled`]), the backward with
 //! the Abramowitz-Stegun 7.1.26 approximation (the formula of PyTorch's
 //! vectorised CPU kernel), whose exp is the Gaussian the derivative needs;
@@ -149,10 +149,10 @@ const ERF_ONE_FROM: f32 = 3.92;
 /// (`bench/reference/erf_fit.py`: max abs error 4.3e-8 in f64, 4.0e-7
 /// evaluated in f32, against 5.3e-7 for 7.1.26 in f32). No exp: ten
 /// multiply-adds, three products and one division, a dependency chain
-/// about half as long as [`erf_and_gauss`]'s: the profile put the old
-/// forward's time in its arithmetic rather than its memory traffic
-/// (docs/performance.md item 39). The backward needs the Gaussian anyway
-/// and keeps 7.1.26, which shares it.
+/// about half as long as [`erf_and_gauss`]'s: with 7.1.26 the forward's
+/// time goes to that arithmetic rather than to its memory traffic, so the
+/// shorter chain is what makes it faster (docs/performance.md). The
+/// backward needs the Gaussian anyway and keeps 7.1.26, which shares it.
 #[inline(always)]
 fn erf_of_scaled<const FMA: bool>(x: f32) -> f32 {
     let m = madd::<FMA>;

@@ -2,8 +2,8 @@
 //!
 //! burn's `AdamW` composes its update from about fourteen whole-tensor
 //! operations (moments, bias corrections, square root, decay, step), each
-//! a pass over the 3.3 M parameters of semapp2 tiny: ~14 ms of a ~255 ms
-//! training step on this machine (docs/performance.md). On flex this
+//! a pass over the 3.3 M parameters of semapp2 tiny, which adds up to a
+//! visible share of a training step (docs/performance.md). On flex this
 //! optimiser reads the parameter, its gradient and both moments once and
 //! writes the three updated tensors in place, split over the rayon pool.
 //! It evaluates burn's formula operation by operation in the same f32

@@ -10,17 +10,14 @@ use crate::grid::{Grid, Layers};
 use crate::semantics::{ChannelKind, ClassSet};
 
 #[derive(Debug, thiserror::Error)]
-pub enum ExportError {
+pub enum RenderError {
     #[error("{path}: cannot write image: {source}")]
     Image {
         path: PathBuf,
         source: image::ImageError,
     },
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
 }
 
 /// Control points of the "inferno" colour map (matplotlib), interpolated
@@ -134,8 +131,8 @@ pub fn render_comparison(truth: &Grid, prediction: &Grid, px_per_cell: u32) -> R
     })
 }
 
-fn save(img: &RgbImage, path: &Path) -> Result<(), ExportError> {
-    img.save(path).map_err(|source| ExportError::Image {
+fn save(img: &RgbImage, path: &Path) -> Result<(), RenderError> {
+    img.save(path).map_err(|source| RenderError::Image {
         path: path.to_owned(),
         source,
     })
@@ -147,11 +144,8 @@ pub fn render_scene(
     scene: &Scene,
     dir: &Path,
     px_per_cell: u32,
-) -> Result<Vec<PathBuf>, ExportError> {
-    std::fs::create_dir_all(dir).map_err(|source| ExportError::Io {
-        path: dir.to_owned(),
-        source,
-    })?;
+) -> Result<Vec<PathBuf>, RenderError> {
+    crate::io::create_dir_all(dir)?;
     let name = &scene.meta.name;
     let mut written = Vec::new();
     let p = dir.join(format!("{name}_semantics.png"));
@@ -178,19 +172,15 @@ pub fn render_scene(
     Ok(written)
 }
 
-/// Training and validation loss per epoch as a line plot (log scale, train
-/// in orange, validation in blue) with a light grid at each decade.
-pub fn render_loss_curve(
-    history: &[crate::train::EpochRecord],
-    width: u32,
-    height: u32,
-) -> RgbImage {
+/// Training and validation loss per epoch (`train[i]`, `val[i]`) as a line
+/// plot (log scale, train in orange, validation in blue) with a light grid
+/// at each decade.
+pub fn render_loss_curve(train: &[f64], val: &[f64], width: u32, height: u32) -> RgbImage {
     let mut img = RgbImage::from_pixel(width, height, Rgb([255, 255, 255]));
     let (l, r, t, b) = (40u32, 10u32, 10u32, 30u32);
     let (pw, ph) = (width - l - r, height - t - b);
-    let values: Vec<f64> = history
-        .iter()
-        .flat_map(|h| [h.train_loss, h.val_loss])
+    let values: Vec<f64> = (train.iter().chain(val))
+        .copied()
         .filter(|v| v.is_finite() && *v > 0.0)
         .collect();
     // Axes.
@@ -217,7 +207,7 @@ pub fn render_loss_curve(
         .ceil()
         .max(lo + 1.0);
     let to_y = |v: f64| t + ph - (((v.log10() - lo) / (hi - lo)) * ph as f64).round() as u32;
-    let n = history.len().max(2) - 1;
+    let n = train.len().max(val.len()).max(2) - 1;
     let to_x = |i: usize| l + ((i as f64 / n as f64) * (pw - 1) as f64).round() as u32;
     let mut decade = lo;
     while decade <= hi {
@@ -246,8 +236,8 @@ pub fn render_loss_curve(
             img.put_pixel(to_x(0), to_y(vals[0]), Rgb(colour));
         }
     };
-    let train: Vec<f64> = history.iter().map(|h| h.train_loss.max(1e-30)).collect();
-    let val: Vec<f64> = history.iter().map(|h| h.val_loss.max(1e-30)).collect();
+    let train: Vec<f64> = train.iter().map(|v| v.max(1e-30)).collect();
+    let val: Vec<f64> = val.iter().map(|v| v.max(1e-30)).collect();
     line(&train, [230, 120, 20]);
     line(&val, [30, 90, 200]);
     img

@@ -4,12 +4,12 @@
 //! flex has a fused LayerNorm forward, but burn's autodiff does not: it
 //! records the decomposed form (mean, centre, square, mean, sqrt, divide,
 //! scale, shift) and differentiates each piece, about twenty single-threaded
-//! passes over the activation per norm and step (2.7 ms forward + backward
-//! at semapp2 tiny's `[32, 65, 192]`, against 0.84 ms in PyTorch;
-//! docs/performance.md). On flex this module computes the forward in one
-//! pass per row and the backward in closed form, recomputing each row's mean
-//! and variance instead of storing them, with rows split over the rayon
-//! pool. Every other backend keeps burn's `LayerNorm`.
+//! passes over the activation per norm and step, several times PyTorch's
+//! fused norm (docs/performance.md). On flex this module computes the
+//! forward in one pass per row and the backward in closed form,
+//! recomputing each row's mean and variance instead of storing them, with
+//! rows split over the rayon pool. Every other backend keeps burn's
+//! `LayerNorm`.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;

@@ -4,23 +4,23 @@
 //! burn's autodiff records attention as its decomposed pieces (two batched
 //! matrix products, the scale, a softmax of max, subtract, exp, sum and
 //! divide), each a full pass with its own buffer, and differentiates every
-//! piece: 10.1 ms forward + backward for one semapp2-tiny block's
-//! `[32, 3, 65, 64]` heads against 7.0 ms in PyTorch (docs/performance.md).
-//! On flex this module runs each (sample, head) pair as one task on the rayon
-//! pool: `S = Q K^T / sqrt(d)`, the softmax in place, `O = P V`, with the
-//! products through `gemm` on the 65 x 65 score matrix, which stays in cache.
-//! The backward recomputes `P` rather than storing it. The op takes the
-//! fused projection `qkv` itself, `[batch, tokens, 3, heads, head_dim]` (a
-//! view of the qkv `linear`'s output), reads each head in place through its
-//! strides, writes the result in `[batch, tokens, heads, head_dim]` order
-//! (the model's head merge is then a free reshape) and the backward writes
-//! the three gradients into one `qkv`-shaped buffer: no split, merge or
-//! gradient concatenation copies, and one projection product each way
-//! instead of three. Under autodiff the forward keeps each head's `P`
-//! (`[batch, heads, tokens, tokens]`, 1.6 MB per semapp2-tiny block) for
-//! the backward, which then skips one of its five products and every `exp`;
-//! called on its own (as the tests do) the backward recomputes `P`. Every
-//! other backend splits `qkv` and keeps burn's `attention`.
+//! piece, which leaves it well behind PyTorch's attention on the CPU
+//! (docs/performance.md). On flex this module runs each (sample, head) pair
+//! as one task on the rayon pool: `S = Q K^T / sqrt(d)`, the softmax in
+//! place, `O = P V`, with the products through `gemm` on the 65 x 65 score
+//! matrix, which stays in cache; the backward recomputes `P` when the forward
+//! kept none. The op takes the fused projection `qkv` itself,
+//! `[batch, tokens, 3, heads, head_dim]` (a view of the qkv `linear`'s
+//! output), reads each head in place through its strides, writes the result
+//! in `[batch, tokens, heads, head_dim]` order (the model's head merge is
+//! then a free reshape) and the backward writes the three gradients into one
+//! `qkv`-shaped buffer: no split, merge or gradient concatenation copies, and
+//! one projection product each way instead of three. Under autodiff the
+//! forward keeps each head's `P` (`[batch, heads, tokens, tokens]`, 1.6 MB
+//! per semapp2-tiny block) for the backward, which then skips one of its five
+//! products and every `exp`; called on its own (as the tests do) the backward
+//! recomputes `P`. Every other backend splits `qkv` and keeps burn's
+//! `attention`.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -221,9 +221,9 @@ unsafe fn product(
 ) {
     // gemm tiles dst's columns 64 at a time, so 65 of them (the 64 patches
     // and the class token of a score matrix) cost a second, mostly empty
-    // tile pass: a 65 x 65 x 64 product runs at 84-93 GFLOP/s on one
-    // thread, its 65 x 64 x 64 part at 158 (examples/gemm_shapes.rs). The
-    // first column then goes as m dot products, the other 64 through gemm.
+    // tile pass, and the 65-column product runs far below the rate of its
+    // 64-column part (examples/gemm_shapes.rs). The first column therefore
+    // goes as m dot products, the other 64 through gemm.
     if n % 64 == 1 && n > 1 && lhs.cs == 1 && rhs.rs == 1 {
         for i in 0..m {
             // SAFETY: row i of lhs and column 0 of rhs are k contiguous

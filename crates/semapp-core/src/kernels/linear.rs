@@ -7,7 +7,7 @@
 //! the broadcast weight, and autodiff differentiates them as such: `b` weight
 //! gradients with an inner dimension of one sample's 65 tokens, written out
 //! (`[32, 768, 192]`, 19 MB, for each `fc2`) and then summed over the batch
-//! on one thread (docs/performance.md, item 31). [`linear_layer`] always
+//! on one thread (docs/performance.md). [`linear_layer`] always
 //! folds the rows, so each weight gradient is one product over all rows.
 
 use burn::prelude::*;

@@ -1,0 +1,202 @@
+//! What a cross-validation is configured with (saved as `crossval.json`
+//! and embedded in its report): the methods, the folds' grouping and the
+//! recipes.
+
+use serde::{Deserialize, Serialize};
+
+use crate::baselines::{LogLinearConfig, PriorKind};
+use crate::crops::{CropSampler, Symmetry};
+use crate::dataset::Target;
+use crate::metrics::GroundDistance;
+use crate::models::ModelKind;
+use crate::objective::{Objective, TargetScale};
+use crate::train::{Recipe, Selection};
+
+/// A method name that does not parse.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct ParseMethodError(pub String);
+
+/// A method under evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "type")]
+pub enum Method {
+    Network {
+        kind: ModelKind,
+        preset: String,
+        mask_ratio: f64,
+        /// What it is trained against (the paper's loss by default).
+        #[serde(default)]
+        objective: Objective,
+    },
+    /// Uniform prior over walkable cells.
+    Uniform,
+    /// Per-class mean density from the training maps.
+    ClassPrior,
+    /// The log-linear model of multi-scale class context (ridge regression for speed).
+    LogLinear,
+}
+
+impl Method {
+    /// `semapp2[:preset][/objective]`, `mae-semapp2[:preset][/objective]`,
+    /// `semapp[:preset][/objective]`, `uniform`, `class-prior`, `log-linear`.
+    /// Objectives: `paper` (the default), `poisson`, `poisson+class-prior`,
+    /// `poisson+log-linear` (see [`Objective`]).
+    pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
+        let (spec, objective) = match spec.split_once('/') {
+            Some((s, o)) => (s, o.parse().map_err(ParseMethodError)?),
+            None => (spec, Objective::Paper),
+        };
+        let (name, preset) = spec.split_once(':').unwrap_or((spec, ""));
+        match name {
+            "uniform" => Ok(Method::Uniform),
+            "class-prior" => Ok(Method::ClassPrior),
+            "log-linear" => Ok(Method::LogLinear),
+            other => {
+                let kind = ModelKind::parse(other).map_err(|e| ParseMethodError(e.to_string()))?;
+                let preset = if preset.is_empty() {
+                    if kind == ModelKind::Semapp {
+                        "cnn31"
+                    } else {
+                        "tiny"
+                    }
+                    .to_string()
+                } else {
+                    preset.to_string()
+                };
+                Ok(Method::Network {
+                    kind,
+                    preset,
+                    mask_ratio: if kind == ModelKind::MaeSemapp2 {
+                        mask_ratio
+                    } else {
+                        0.0
+                    },
+                    objective,
+                })
+            }
+        }
+    }
+
+    /// Name used in file names and tables.
+    pub fn label(&self) -> String {
+        match self {
+            Method::Uniform => "uniform".into(),
+            Method::ClassPrior => "class-prior".into(),
+            Method::LogLinear => "log-linear".into(),
+            Method::Network {
+                kind,
+                preset,
+                mask_ratio,
+                objective,
+            } => {
+                let base = match kind {
+                    ModelKind::MaeSemapp2 => {
+                        format!(
+                            "{kind}-{preset}-m{:02}",
+                            (mask_ratio * 100.0).round() as u32
+                        )
+                    }
+                    _ => format!("{kind}-{preset}"),
+                };
+                match objective {
+                    Objective::Paper => base,
+                    Objective::Poisson { prior: None } => format!("{base}-poisson"),
+                    Objective::Poisson {
+                        prior: Some(PriorKind::ClassPrior),
+                    } => format!("{base}-poisson-cp"),
+                    Objective::Poisson {
+                        prior: Some(PriorKind::LogLinear),
+                    } => format!("{base}-poisson-ll"),
+                }
+            }
+        }
+    }
+}
+
+/// Everything a cross-validation depends on (saved as `crossval.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CrossvalConfig {
+    pub methods: Vec<Method>,
+    pub target: Target,
+    /// Test maps, one fold each.
+    pub folds: Vec<String>,
+    /// Validation maps per fold, drawn by seed from the non-test maps.
+    pub val_count: usize,
+    pub seed: u64,
+    pub crop_size: usize,
+    pub patch: usize,
+    pub vit_recipe: Recipe,
+    pub cnn_recipe: Recipe,
+    pub crops: CropSampler,
+    pub symmetries: Vec<Symmetry>,
+    pub val_crops_per_scene: usize,
+    pub target_scale: TargetScale,
+    /// Sliding-window stride for whole-map prediction.
+    pub stride: usize,
+    pub ground: GroundDistanceName,
+    pub dataset: String,
+    /// Which maps a fold keeps out of training besides its test map.
+    #[serde(default)]
+    pub group_by: GroupBy,
+    /// The log-linear baseline's features and penalty (also the networks'
+    /// prior when they use it).
+    #[serde(default)]
+    pub loglinear: LogLinearConfig,
+    /// How networks trained with the Poisson objective pick their best
+    /// epoch (networks with the paper's objective follow the paper: by
+    /// validation loss).
+    #[serde(default)]
+    pub selection: Selection,
+}
+
+/// The unit a fold leaves out.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroupBy {
+    /// Only the test map (the paper's leave-one-map-out).
+    #[default]
+    Map,
+    /// The test map and every other map of the same scene ([`scene_of`]).
+    Scene,
+}
+
+impl std::str::FromStr for GroupBy {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "map" => Ok(GroupBy::Map),
+            "scene" => Ok(GroupBy::Scene),
+            other => Err(format!("unknown grouping \"{other}\": use map or scene")),
+        }
+    }
+}
+
+/// The place a map shows: its name without the trailing video number
+/// (`stanford_coupa3` and `stanford_coupa0` are both `stanford_coupa`;
+/// a name without digits is its own place).
+pub fn scene_of(map: &str) -> &str {
+    let stem = map.trim_end_matches(|c: char| c.is_ascii_digit());
+    if stem.is_empty() {
+        map
+    } else {
+        stem
+    }
+}
+
+/// Serializable ground distance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundDistanceName {
+    Manhattan,
+    Euclidean,
+}
+
+impl From<GroundDistanceName> for GroundDistance {
+    fn from(g: GroundDistanceName) -> Self {
+        match g {
+            GroundDistanceName::Manhattan => GroundDistance::Manhattan,
+            GroundDistanceName::Euclidean => GroundDistance::Euclidean,
+        }
+    }
+}

@@ -1,0 +1,142 @@
+#!/usr/bin/env python3
+"""Writes the README's two tables from committed results, so they are never retyped.
+
+    python3 docs/tables.py           # rewrite the blocks in README.md
+    python3 docs/tables.py --check   # exit 1 if README.md is not what the results say (CI)
+
+The results table comes from the leave-one-map-out and leave-one-scene-out
+reports of docs/results/sdd13-context/ (new recipe and baselines) and the
+paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-map-out
+only); the benchmark table from bench/results/latest.json. Each goes between
+its `<!-- name:begin -->` and `<!-- name:end -->` markers. Standard library only.
+"""
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CONTEXT = ROOT / "docs/results/sdd13-context"
+PAPER = ROOT / "docs/results/sdd13-occupancy"
+BENCH = ROOT / "bench/results/latest.json"
+
+NAMES = {
+    "uniform": "uniform over walkable cells",
+    "class-prior": "class prior",
+    "log-linear": "log-linear model (multi-scale class context)",
+    "semapp2-tiny-poisson-ll": "semapp2 tiny, Poisson loss, correcting the log-linear model",
+    "semapp2-tiny": "semapp2 tiny, the paper's loss (MSE), 5 epochs",
+    "mae-semapp2-tiny-m75": "MAE-semapp2 tiny (75 % masked), the paper's loss, 5 epochs",
+    "semapp-cnn31": "CNN-31, the paper's loss (BCE), 2 epochs",
+}
+
+
+def load(path):
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def kl_by_map(report, method):
+    return {
+        r["test"]: r["metrics"]["kl"] for r in report["per_map"] if r["method"] == method
+    }
+
+
+def methods(report):
+    return [s["method"] for s in report["summary"]]
+
+
+def wilcoxon(report, a, b):
+    for row in report["pairwise"]:
+        if {row["a"], row["b"]} == {a, b}:
+            return row.get("wilcoxon_p")
+    return None
+
+
+def stats(report, method):
+    """(mean KL, mean information gain, wins over the class prior, maps, p)."""
+    kl = kl_by_map(report, method)
+    prior = kl_by_map(report, "class-prior")
+    maps = sorted(set(kl) & set(prior))
+    gains = [prior[m] - kl[m] for m in maps]
+    wins = sum(g > 0 for g in gains)
+    mean = lambda xs: sum(xs) / len(xs)
+    p = None if method == "class-prior" else wilcoxon(report, method, "class-prior")
+    return mean([kl[m] for m in maps]), mean(gains), wins, len(maps), p
+
+
+def cell(report, method):
+    if report is None or method not in methods(report):
+        return ["not run"] * 3
+    kl, gain, wins, n, p = stats(report, method)
+    won = "-" if method == "class-prior" else f"{wins}/{n}" + ("" if p is None else f" (p {p:.2g})")
+    return [f"{kl:.3f}", f"{gain:+.3f}", won]
+
+
+def results_table():
+    lomo, loso, paper = (load(CONTEXT / "map/report.json"), load(CONTEXT / "scene/report.json"),
+                         load(PAPER / "report.json"))
+    if lomo is None:
+        return "(no results yet: see docs/results/sdd13-context/README.md)"
+    rows = [
+        "| method | KL, map out | gain | beats class prior | KL, scene out | gain | beats class prior |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    order = methods(lomo)
+    order = [m for m in ["uniform", "class-prior", "log-linear"] if m in order] + [
+        m for m in order if m not in ("uniform", "class-prior", "log-linear")
+    ]
+    for m in order:
+        rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(lomo, m) + cell(loso, m)) + " |")
+    if paper is not None:
+        for m in methods(paper):
+            if m in ("uniform", "class-prior", "log-linear"):
+                continue
+            rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(paper, m) + ["not run"] * 3) + " |")
+    return "\n".join(rows)
+
+
+def bench_table():
+    b = load(BENCH)
+    if b is None:
+        return "(no benchmark yet: run bench/run.sh)"
+    m = b["meta"]
+    rows = [
+        f"{m['date']}, {m['cpu']}, {m['cores']} cores ({m['flags']}), {m['rounds']} round(s); "
+        "semapp's time over PyTorch's (< 1: semapp is faster):",
+        "",
+        "| row | PyTorch | semapp | semapp / PyTorch |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+
+    def t(x):
+        return f"{x * 1000:.0f} ms" if x < 1 else f"{x:.2f} s"
+
+    for r in b["rows"]:
+        if "pytorch" not in r or "semapp" not in r:
+            continue
+        ratio = f"{r['ratio']:.2f}" if r["ratio"] >= 0.1 else f"{r['ratio']:.2g}"
+        rows.append(f"| {r['label']} | {t(r['pytorch']['median'])} | {t(r['semapp']['median'])} | "
+                    f"{ratio} |")
+    return "\n".join(rows)
+
+
+def fill(text, name, body):
+    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+    i, j = text.find(begin), text.find(end)
+    if i < 0 or j < i:
+        sys.exit(f"README.md: markers {begin} ... {end} not found")
+    return text[: i + len(begin)] + "\n" + body + "\n" + text[j:]
+
+
+def main():
+    readme = ROOT / "README.md"
+    old = readme.read_text()
+    new = fill(fill(old, "results", results_table()), "bench", bench_table())
+    if "--check" in sys.argv[1:]:
+        if new != old:
+            sys.exit("README.md's tables differ from the results: run python3 docs/tables.py")
+        return
+    readme.write_text(new)
+
+
+if __name__ == "__main__":
+    main()
