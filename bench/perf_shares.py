@@ -2,7 +2,7 @@
 """Shares of a `perf` profile by what the time was spent on.
 
     perf record -o run.data -e cpu-clock -F 300 --call-graph dwarf,16384 \
-        target/release/examples/bench_semapp --work /tmp/w --rows train_semapp2_tiny
+        target/release/bench_semapp --work /tmp/w --rows train_semapp2_tiny
     perf script -i run.data > run.txt
     bench/perf_shares.py run.txt [--skip SECONDS] [--top N]
 

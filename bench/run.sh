@@ -64,11 +64,11 @@ if ! "$PY" -c "import torch, numpy, ot, pandas" 2>/dev/null; then
 fi
 
 echo "== building the release benchmark"
-cargo build --release -q -p semapp-core --example bench_semapp --example fma_peak
-BIN=target/release/examples/bench_semapp
+cargo build --release -q -p semapp-bench --bin bench_semapp --bin fma_peak
+BIN=target/release/bench_semapp
 # The machine's multiply-add peak now (register-only FMA loops), before and
 # after the rounds: the ceiling the GFLOP/s columns read against.
-peak() { target/release/examples/fma_peak --threads "$THREADS" || echo null; }
+peak() { target/release/fma_peak --threads "$THREADS" || echo null; }
 
 WORK="$(mktemp -d -t semapp-bench.XXXXXX)"
 trap 'rm -rf "$WORK"' EXIT

@@ -2,7 +2,7 @@
 """PyTorch's (MKL's) matrix products at semapp2 tiny's (or small's) forward shapes.
 
 The counterpart of the forward rows of
-`crates/semapp-core/examples/gemm_shapes.rs`: GFLOP/s of `a @ b` with a
+`bench/src/bin/gemm_shapes.rs`: GFLOP/s of `a @ b` with a
 `[m, k]` and b `[k, n]`, median and best of `--runs` products, on 1 and on
 `--threads` threads.
 

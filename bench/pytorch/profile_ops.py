@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """PyTorch timings of the ops of a semapp2-tiny forward, at the model's shapes.
 
-The counterpart of `crates/semapp-core/examples/profile_ops.rs` (same op
+The counterpart of `bench/src/bin/profile_ops.rs` (same op
 list, same JSON lines): forward under inference_mode, and forward + backward
 of the sum w.r.t. the inputs.
 

@@ -222,7 +222,7 @@ unsafe fn product(
     // gemm tiles dst's columns 64 at a time, so 65 of them (the 64 patches
     // and the class token of a score matrix) cost a second, mostly empty
     // tile pass, and the 65-column product runs far below the rate of its
-    // 64-column part (examples/gemm_shapes.rs). The first column therefore
+    // 64-column part (bench/src/bin/gemm_shapes.rs). The first column therefore
     // goes as m dot products, the other 64 through gemm.
     if n % 64 == 1 && n > 1 && lhs.cs == 1 && rhs.rs == 1 {
         for i in 0..m {

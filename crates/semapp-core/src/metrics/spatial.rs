@@ -159,7 +159,7 @@ impl fmt::Display for SpatialEmd {
 /// `n_cells / 2^50` times the grid diameter (below 1e-10 of the diameter
 /// for a million cells).
 ///
-/// Run time (release build, `examples/emd_speed.rs`, a shared 2-core
+/// Run time (release build, `bench/src/bin/emd_speed.rs`, a shared 2-core
 /// machine): on a 100 × 200 map the Manhattan EMD takes about 0.1–0.15 s for
 /// dense maps, the exact Euclidean one about 0.2 s for supports of ~1,300
 /// cells, and the 16-neighbour fallback about 0.4 s for dense maps.

@@ -1,6 +1,6 @@
 //! Times the spatial EMD on a realistic 100 x 200 map (20,000 cells).
 //!
-//! Run with `cargo run --release --example emd_speed`. Prints the median of
+//! Run with `cargo run --release -p semapp-bench --bin emd_speed`. Prints the median of
 //! 5 runs for each case.
 
 use std::time::{Duration, Instant};

@@ -1,8 +1,8 @@
 //! semapp's side of the PyTorch comparison (`bench/run.sh` runs both sides).
 //!
 //! ```sh
-//! cargo run --release -p semapp-core --example bench_semapp -- --work DIR --prepare
-//! cargo run --release -p semapp-core --example bench_semapp -- --work DIR [--rows a,b] [--quick]
+//! cargo run --release -p semapp-bench --bin bench_semapp -- --work DIR --prepare
+//! cargo run --release -p semapp-bench --bin bench_semapp -- --work DIR [--rows a,b] [--quick]
 //! ```
 //!
 //! `--prepare` writes the shared inputs into `DIR`: a generated ~4 MB SDD

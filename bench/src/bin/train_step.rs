@@ -1,6 +1,6 @@
 //! Times one training step (forward, backward, optimiser) of a model at
 //! batch 32 of 13x64x64 crops on the flex CPU backend:
-//! `cargo run --release -p semapp-core --example train_step -- [semapp2|semapp] [preset]`.
+//! `cargo run --release -p semapp-bench --bin train_step -- [semapp2|semapp] [preset]`.
 
 use std::time::Instant;
 

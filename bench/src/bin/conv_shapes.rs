@@ -4,7 +4,7 @@
 //! flipped-kernel convolution that vendor/burn-flex uses from 8 input
 //! channels) and the weight gradient, each with its GFLOP/s.
 //!
-//! `RAYON_NUM_THREADS=2 cargo run --release -p semapp-core --example conv_shapes`
+//! `RAYON_NUM_THREADS=2 cargo run --release -p semapp-bench --bin conv_shapes`
 //!
 //! Median of 7 timed runs after one warm-up; runs vary with the machine's
 //! load, so compare rows of one run.

@@ -7,7 +7,7 @@
 //! GFLOP/s columns read against it. One JSON line on stdout.
 //!
 //! ```sh
-//! cargo run --release -p semapp-core --example fma_peak -- --threads 2
+//! cargo run --release -p semapp-bench --bin fma_peak -- --threads 2
 //! ```
 
 use std::time::Instant;

@@ -11,7 +11,7 @@
 //! times semapp2 small's forward products. See docs/performance.md.
 //!
 //! ```sh
-//! cargo run --release -p semapp-core --example gemm_shapes [-- small]
+//! cargo run --release -p semapp-bench --bin gemm_shapes [-- small]
 //! ```
 
 use std::time::Instant;

@@ -4,7 +4,7 @@
 //! forward + backward (autodiff device). `bench/pytorch/profile_ops.py`
 //! times the same ops in PyTorch.
 //!
-//! `cargo run --release -p semapp-core --example profile_ops -- [--threads 2] [--runs 15] [--only TEXT]`
+//! `cargo run --release -p semapp-bench --bin profile_ops -- [--threads 2] [--runs 15] [--only TEXT]`
 //! (`--only`: the ops whose name contains TEXT)
 //!
 //! Prints JSON lines `{op, count, fwd_ms, fwd_bwd_ms}`: `count` is how often
