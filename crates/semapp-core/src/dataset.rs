@@ -249,7 +249,7 @@ impl Scene {
     /// Reads a scene directory.
     pub fn read(dir: &Path) -> Result<Self> {
         let meta_path = dir.join("scene.toml");
-        let text = std::fs::read_to_string(&meta_path).map_err(io(&meta_path))?;
+        let text = crate::io::read_to_string(&meta_path)?;
         let meta: SceneMeta = toml::from_str(&text).map_err(|e| DatasetError::Meta {
             path: meta_path.clone(),
             message: e.to_string(),
@@ -317,22 +317,15 @@ impl Scene {
 /// Writes a little-endian f32 C-order `.npy` atomically (temporary file in
 /// the same directory, renamed into place when complete).
 pub fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(path))?;
-    {
+    crate::io::atomic_write_with(path, |file| {
         let mut w = npyz::WriteOptions::new()
             .default_dtype()
             .shape(shape)
-            .writer(BufWriter::new(tmp.as_file()))
-            .begin_nd()
-            .map_err(io(path))?;
-        w.extend(data.iter().copied()).map_err(io(path))?;
-        w.finish().map_err(io(path))?;
-    }
-    tmp.persist(path).map_err(|e| io(path)(e.error))?;
+            .writer(BufWriter::new(file))
+            .begin_nd()?;
+        w.extend(data.iter().copied())?;
+        w.finish()
+    })?;
     Ok(())
 }
 

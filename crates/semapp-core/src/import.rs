@@ -91,7 +91,7 @@ pub struct MapScale {
 /// Reads `scales.csv` (header row naming the columns; `map`,
 /// `map_width`, `map_height`, `map_m_per_px`, `grid_m_per_cell` are used).
 pub fn read_map_scales(path: &Path) -> Result<Vec<MapScale>> {
-    let text = std::fs::read_to_string(path).map_err(io(path))?;
+    let text = crate::io::read_to_string(path)?;
     let mut lines = text
         .lines()
         .enumerate()

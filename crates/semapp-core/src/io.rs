@@ -48,20 +48,28 @@ pub fn rename(from: &Path, to: &Path) -> Result<(), IoError> {
     std::fs::rename(from, to).map_err(at(to))
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same directory,
-/// renamed into place only when complete.
-pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
+/// Writes `path` through a temporary file in the same directory, filled by
+/// `write` and renamed into place only when `write` succeeded.
+pub fn atomic_write_with(
+    path: &Path,
+    write: impl FnOnce(&std::fs::File) -> std::io::Result<()>,
+) -> Result<(), IoError> {
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
     let tmp = tempfile::NamedTempFile::new_in(dir).map_err(at(path))?;
-    std::fs::write(tmp.path(), bytes).map_err(at(path))?;
+    write(tmp.as_file()).map_err(at(path))?;
     tmp.persist(path).map_err(|e| IoError::Io {
         path: path.to_owned(),
         source: e.error,
     })?;
     Ok(())
+}
+
+/// Writes `bytes` to `path` atomically (see [`atomic_write_with`]).
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
+    atomic_write_with(path, |mut file| std::io::Write::write_all(&mut file, bytes))
 }
 
 /// Writes `value` as pretty-printed JSON, atomically.

@@ -423,7 +423,7 @@ fn stopped_samples(track: &Track, speeds: &[f64], opts: &PriorOptions) -> Vec<bo
 /// Reads one of the authors' `humandensity-*.csv` grids: comma-separated
 /// numbers, one row of cells per line.
 pub fn read_density_csv(path: &Path) -> Result<Grid> {
-    let text = std::fs::read_to_string(path).map_err(crate::io::at(path))?;
+    let text = crate::io::read_to_string(path)?;
     let mut data = Vec::new();
     let mut width = None;
     let mut height = 0usize;

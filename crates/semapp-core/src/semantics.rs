@@ -109,7 +109,7 @@ pub struct LabelMap {
 
 impl LabelMap {
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(crate::io::at(path))?;
+        let text = crate::io::read_to_string(path)?;
         Self::parse(&text, path)
     }
 

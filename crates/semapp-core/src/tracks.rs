@@ -339,7 +339,7 @@ impl SddScales {
     /// full YAML parser is not needed for this fixed shape; anything else is
     /// reported with its line.
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(crate::io::at(path))?;
+        let text = crate::io::read_to_string(path)?;
         let mut scales = HashMap::new();
         let mut scene: Option<String> = None;
         let mut video: Option<String> = None;

@@ -359,7 +359,7 @@ pub fn write_simulation(
 /// Reads `sim.json` of a simulation folder.
 pub fn read_manifest(dir: &Path) -> Result<SimManifest> {
     let p = dir.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&p).map_err(io(&p))?;
+    let text = crate::io::read_to_string(&p)?;
     serde_json::from_str(&text).map_err(|e| SimError::Manifest {
         path: p.clone(),
         message: e.to_string(),
