@@ -40,6 +40,8 @@ pub enum CropsError {
         w: usize,
         expect_c: usize,
     },
+    #[error("{len} weights for a {size}x{size} crop")]
+    WeightsShape { size: usize, len: usize },
 }
 
 type Result<T> = std::result::Result<T, CropsError>;
@@ -396,6 +398,18 @@ pub fn pad_to(layers: &Layers, size: usize) -> Layers {
     out
 }
 
+/// Weights of a window's cells that fall towards its edges, where a window
+/// sees least of the cell's surroundings: `t(r) t(k)` with
+/// `t(x) = sin(pi (x + 1/2) / size)`, positive everywhere, 1 at the centre.
+pub fn taper_weights(size: usize) -> Vec<f32> {
+    let t: Vec<f64> = (0..size)
+        .map(|x| (std::f64::consts::PI * (x as f64 + 0.5) / size as f64).sin())
+        .collect();
+    t.iter()
+        .flat_map(|&a| t.iter().map(move |&b| (a * b) as f32))
+        .collect()
+}
+
 /// Accumulates per-crop predictions and averages them where crops overlap.
 #[derive(Debug, Clone)]
 pub struct MapAssembler {
@@ -403,7 +417,7 @@ pub struct MapAssembler {
     width: usize,
     height: usize,
     sum: Vec<f64>,
-    count: Vec<u32>,
+    weight: Vec<f64>,
 }
 
 impl MapAssembler {
@@ -413,12 +427,23 @@ impl MapAssembler {
             width,
             height,
             sum: vec![0.0; channels * width * height],
-            count: vec![0; width * height],
+            weight: vec![0.0; width * height],
         }
     }
 
     /// Adds the prediction for `window` (`[channels, size, size]`, unrotated).
     pub fn add(&mut self, window: CropWindow, prediction: &Layers) -> Result<()> {
+        self.add_weighted(window, prediction, None)
+    }
+
+    /// Adds the prediction for `window`, each of its cells counted with
+    /// `weights[r * size + k]` (positive; `None`: all 1) in the weighted mean.
+    pub fn add_weighted(
+        &mut self,
+        window: CropWindow,
+        prediction: &Layers,
+        weights: Option<&[f32]>,
+    ) -> Result<()> {
         let s = window.size;
         if (
             prediction.channels(),
@@ -434,13 +459,20 @@ impl MapAssembler {
                 expect_c: self.channels,
             });
         }
+        if let Some(w) = weights.filter(|w| w.len() != s * s) {
+            return Err(CropsError::WeightsShape {
+                size: s,
+                len: w.len(),
+            });
+        }
         let n = self.width * self.height;
         for r in 0..s.min(self.height.saturating_sub(window.row)) {
             for k in 0..s.min(self.width.saturating_sub(window.col)) {
                 let cell = (window.row + r) * self.width + window.col + k;
-                self.count[cell] += 1;
+                let wt = weights.map_or(1.0, |w| w[r * s + k] as f64);
+                self.weight[cell] += wt;
                 for c in 0..self.channels {
-                    self.sum[c * n + cell] += prediction.channel(c)[r * s + k] as f64;
+                    self.sum[c * n + cell] += wt * prediction.channel(c)[r * s + k] as f64;
                 }
             }
         }
@@ -449,17 +481,17 @@ impl MapAssembler {
 
     /// Fraction of cells covered by at least one crop.
     pub fn coverage(&self) -> f64 {
-        self.count.iter().filter(|&&c| c > 0).count() as f64 / self.count.len().max(1) as f64
+        self.weight.iter().filter(|&&c| c > 0.0).count() as f64 / self.weight.len().max(1) as f64
     }
 
-    /// The mean prediction per cell (0 where no crop reached).
+    /// The (weighted) mean prediction per cell (0 where no crop reached).
     pub fn finish(self) -> Layers {
         let n = self.width * self.height;
         let data = (0..self.channels * n)
             .map(|i| {
-                let c = self.count[i % n];
-                if c > 0 {
-                    (self.sum[i] / c as f64) as f32
+                let c = self.weight[i % n];
+                if c > 0.0 {
+                    (self.sum[i] / c) as f32
                 } else {
                     0.0
                 }

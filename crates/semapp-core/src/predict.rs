@@ -6,10 +6,10 @@
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::baselines::{BaselineError, NetworkPrior};
-use crate::crops::{CropWindow, CropsError};
+use crate::crops::{taper_weights, CropWindow, CropsError, Symmetry};
 use crate::dataset::{Scene, Target};
 use crate::grid::{Grid, Layers};
 use crate::io::IoError;
@@ -63,6 +63,33 @@ pub(crate) fn prior_offsets(priors: &[NetworkPrior], scene: &Scene) -> Result<La
     Layers::stack(&grids).ok_or_else(|| PredictError::Setup("a prior for no target".into()))
 }
 
+/// How window predictions become one map.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Stitching {
+    /// Test-time augmentation: every window is also predicted under each of
+    /// these symmetries, mapped back and averaged with the others (empty:
+    /// the window as it is). The networks are trained under symmetries, so
+    /// each view is an equally good, partly independent estimate.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub symmetries: Vec<Symmetry>,
+    /// Weight each window's cells by [`taper_weights`] in the overlaps
+    /// (instead of equally): a cell counts most in the windows that see it
+    /// in their middle, with context on every side.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub taper: bool,
+}
+
+impl Stitching {
+    /// The views each window is predicted under.
+    fn views(&self) -> Vec<Symmetry> {
+        if self.symmetries.is_empty() {
+            vec![Symmetry::Identity]
+        } else {
+            self.symmetries.clone()
+        }
+    }
+}
+
 /// Whole-map prediction with a network in memory (trained or training).
 pub(crate) struct MapPredictor<'a> {
     pub(crate) net: &'a Network,
@@ -70,6 +97,7 @@ pub(crate) struct MapPredictor<'a> {
     pub(crate) objective: Objective,
     pub(crate) target_scale: TargetScale,
     pub(crate) device: &'a Device,
+    pub(crate) stitching: &'a Stitching,
 }
 
 impl MapPredictor<'_> {
@@ -91,19 +119,26 @@ impl MapPredictor<'_> {
             padded.width(),
             padded.height(),
         );
+        let views = self.stitching.views();
+        let weights = self.stitching.taper.then(|| taper_weights(size));
+        let jobs: Vec<(CropWindow, Symmetry)> = windows
+            .iter()
+            .flat_map(|&w| views.iter().map(move |&v| (w, v)))
+            .collect();
         // As few batches as `batch` allows, all but the last of one size
         // (40 windows at batch 32 run as 20 + 20, not 32 + 8): a small last
         // batch runs its products at a fraction of the others' rate.
-        let batches = windows.len().div_ceil(batch.max(1)).max(1);
-        for chunk in windows.chunks(windows.len().div_ceil(batches).max(1)) {
+        let batches = jobs.len().div_ceil(batch.max(1)).max(1);
+        for chunk in jobs.chunks(jobs.len().div_ceil(batches).max(1)) {
             let crops: Vec<Layers> = chunk
                 .iter()
-                .map(|w| padded.window(w.col, w.row, w.size, w.size))
+                .map(|(w, v)| v.apply(&padded.window(w.col, w.row, w.size, w.size)))
                 .collect();
             let refs: Vec<&Layers> = crops.iter().collect();
             let x = batch_tensor(&refs, self.device);
             let out = unbatch(output(self.net, self.objective, x, None, None));
-            for (w, mut p) in chunk.iter().zip(out) {
+            for ((w, v), p) in chunk.iter().zip(out) {
+                let mut p = v.inverse().apply(&p);
                 if self.objective == Objective::Paper {
                     for (i, &t) in self.spec.targets.iter().enumerate() {
                         if t != Target::Speed {
@@ -114,7 +149,7 @@ impl MapPredictor<'_> {
                         }
                     }
                 }
-                asm.add(*w, &p)?;
+                asm.add_weighted(*w, &p, weights.as_deref())?;
             }
         }
         let coverage = asm.coverage();
@@ -169,6 +204,8 @@ pub struct Predictor {
     pub objective: Objective,
     /// The fitted priors the network corrects, one per target (or none).
     pub priors: Vec<NetworkPrior>,
+    /// How windows are combined into a map (see [`Predictor::with_stitching`]).
+    pub stitching: Stitching,
     device: Device,
 }
 
@@ -184,8 +221,15 @@ impl Predictor {
             target_scale: TargetScale::Max,
             objective: Objective::Paper,
             priors: Vec::new(),
+            stitching: Stitching::default(),
             device,
         }
+    }
+
+    /// Predicts maps with `stitching` (test-time symmetries, tapered overlaps).
+    pub fn with_stitching(mut self, stitching: Stitching) -> Self {
+        self.stitching = stitching;
+        self
     }
 
     /// Loads the best (or, with `last`, the latest) weights of a run.
@@ -219,6 +263,7 @@ impl Predictor {
             target_scale: config.target_scale,
             objective: config.objective,
             priors,
+            stitching: Stitching::default(),
             device,
         })
     }
@@ -250,6 +295,7 @@ impl Predictor {
             objective: self.objective,
             target_scale: self.target_scale,
             device: &self.device,
+            stitching: &self.stitching,
         }
     }
 

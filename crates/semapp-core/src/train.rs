@@ -28,7 +28,7 @@ use crate::io::{self as fsio, IoError};
 use crate::models::vit::mask_rng;
 use crate::models::{batch_tensor, ModelKind, ModelSpec, ModelsError, Network, PatchMask};
 use crate::objective::{objective_loss, output, scale_target, Objective, TargetScale};
-use crate::predict::{prior_offsets, MapPredictor, PredictError, PRIOR_FILE};
+use crate::predict::{prior_offsets, MapPredictor, PredictError, Stitching, PRIOR_FILE};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -750,6 +750,7 @@ fn validation_kl(
             objective: cfg.objective,
             target_scale: cfg.target_scale,
             device,
+            stitching: &Stitching::default(),
         };
         let (raw, _) = map.assemble(sem, &windows, bs)?;
         let grids = map.finish(raw, s.offset.as_ref());

@@ -343,7 +343,30 @@ fn methods_name_their_objective() {
         "semapp-cnn31-poisson-ll"
     );
     assert_eq!(label("log-linear"), "log-linear");
+    // Stitching, ensembles and seeds: new labels over the same training runs.
+    assert_eq!(
+        label("semapp2/poisson+log-linear@tta@taper@ens3"),
+        "semapp2-tiny-poisson-ll-tta-taper-ens3"
+    );
+    let ens = Method::parse("semapp2/poisson@ens3@tta", 0.0).unwrap();
+    assert_eq!(
+        (0..3).map(|k| ens.run_label(k)).collect::<Vec<_>>(),
+        [
+            "semapp2-tiny-poisson",
+            "semapp2-tiny-poisson-seed1",
+            "semapp2-tiny-poisson-seed2"
+        ]
+    );
+    let second = Method::parse("semapp2/poisson@seed1", 0.0).unwrap();
+    assert_eq!(second.label(), "semapp2-tiny-poisson-seed1");
+    assert_eq!(second.run_label(0), ens.run_label(1));
     for bad in [
+        "semapp2@ens1",
+        "semapp2@ens",
+        "semapp2@tta2",
+        "semapp2@seed",
+        "class-prior@tta",
+        "log-linear@ens2",
         "semapp2/mse",
         "semapp2/poisson+uniform",
         "semapp2/poisson+",
@@ -351,4 +374,64 @@ fn methods_name_their_objective() {
     ] {
         assert!(Method::parse(bad, 0.0).is_err(), "{bad}");
     }
+}
+
+/// An ensemble trains its members beside the single network (member 0 is
+/// the single network's run) and predicts the mean of their distributions;
+/// its members, scored on their own, reuse those runs without training.
+#[test]
+fn an_ensemble_averages_its_members_and_shares_their_runs() {
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let mut cfg = config();
+    cfg.methods = vec![
+        Method::parse("semapp2/poisson+log-linear@ens2", 0.0).unwrap(),
+        Method::parse("semapp2/poisson+log-linear", 0.0).unwrap(),
+        Method::parse("semapp2/poisson+log-linear@seed1", 0.0).unwrap(),
+    ];
+    cfg.folds = vec!["a".into()];
+    // Members must move away from the prior they all start at: no warm-up
+    // (its first step runs at rate 0), and no selection that may keep it.
+    cfg.vit_recipe.warmup_epochs = 0.0;
+    cfg.vit_recipe.epochs = 1;
+    cfg.selection = Selection::ValLoss;
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("ens");
+    let report = run_crossval(&cfg, &scenes, &out, Device::flex(), &Quiet).unwrap();
+    let fold = out.join("folds/a");
+    let runs: Vec<String> = std::fs::read_dir(&fold)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    let mut runs = runs;
+    runs.sort();
+    assert_eq!(
+        runs,
+        ["semapp2-tiny-poisson-ll", "semapp2-tiny-poisson-ll-seed1"]
+    );
+    let read = |label: &str| read_prediction(&out, "a", label).unwrap();
+    let ens = read("semapp2-tiny-poisson-ll-ens2");
+    let (m0, m1) = (
+        read("semapp2-tiny-poisson-ll"),
+        read("semapp2-tiny-poisson-ll-seed1"),
+    );
+    assert!((ens.sum() - 1.0).abs() < 1e-4);
+    let mut apart = 0f32;
+    for ((e, a), b) in ens.data().iter().zip(m0.data()).zip(m1.data()) {
+        assert!((e - (a + b) / 2.0).abs() < 1e-6, "{e} vs ({a} + {b}) / 2");
+        apart = apart.max((a - b).abs());
+    }
+    assert!(apart > 1e-6, "both members predict the same map");
+    // Only the ensemble trained (twice); the members' results took no training.
+    let seconds = |m: &str| {
+        report
+            .per_map
+            .iter()
+            .find(|r| r.method == m)
+            .unwrap()
+            .seconds
+    };
+    assert!(seconds("semapp2-tiny-poisson-ll") < seconds("semapp2-tiny-poisson-ll-ens2"));
 }

@@ -10,9 +10,10 @@ use semapp_core::baselines::{LogLinearConfig, NetworkPrior, PriorKind, PRIOR_FLO
 use semapp_core::crops::{sliding_windows, CropSampler, Symmetry};
 use semapp_core::dataset::Scene;
 use semapp_core::dataset::Target;
+use semapp_core::grid::Layers;
 use semapp_core::models::{ModelKind, ModelSpec};
 use semapp_core::objective::{Objective, TargetScale};
-use semapp_core::predict::Predictor;
+use semapp_core::predict::{Predictor, Stitching};
 use semapp_core::train::{Recipe, Selection, Silent, TrainConfig, Trainer};
 
 /// The largest absolute difference between two equally long grids.
@@ -147,6 +148,48 @@ fn trained_model_predicts_whole_maps() {
     }
 }
 
+/// Test-time augmentation over the 8 symmetries of the square makes a
+/// whole-map prediction equivariant (on windows placed symmetrically):
+/// predicting a rotated or mirrored map gives the rotated or mirrored
+/// prediction, which a single view of each window does not. Tapered
+/// overlaps keep the map a distribution.
+#[test]
+fn test_time_symmetries_make_predictions_equivariant() {
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let cfg = config(ModelKind::Semapp2, "tiny");
+    let device = Device::flex();
+    let net = cfg.model.init(&device).unwrap();
+    let plain = Predictor::new(cfg.model.clone(), net, 16, device);
+    let tta = Predictor::new(cfg.model.clone(), plain.net.clone(), 16, Device::flex())
+        .with_stitching(Stitching {
+            symmetries: Symmetry::ALL.to_vec(),
+            taper: true,
+        });
+    let test = stripes("t", 1);
+    // Offsets 0, 8, 16 on a 32-cell side: the same set read from either end.
+    let windows = sliding_windows(32, 32, 16, 8).unwrap();
+    let as_layers = |p: &Predictor, sem: &Layers| {
+        let (g, _) = p.predict_map(sem, &windows, 8).unwrap();
+        assert!((g[0].sum() - 1.0).abs() < 1e-4);
+        Layers::stack(&g).unwrap()
+    };
+    let mut worst_plain = 0f32;
+    for g in [Symmetry::Rot90, Symmetry::FlipH, Symmetry::Transpose] {
+        let moved = g.apply(&test.semantics);
+        let want = g.apply(&as_layers(&tta, &test.semantics));
+        let got = as_layers(&tta, &moved);
+        let diff = max_abs_diff(got.channel(0), want.channel(0));
+        assert!(diff < 1e-6, "{g:?}: max diff {diff}");
+        let want = g.apply(&as_layers(&plain, &test.semantics));
+        let got = as_layers(&plain, &moved);
+        worst_plain = worst_plain.max(max_abs_diff(got.channel(0), want.channel(0)));
+    }
+    assert!(
+        worst_plain > 1e-5,
+        "a single view is equivariant too ({worst_plain}): the test shows nothing"
+    );
+}
+
 /// An untrained correction (last layer zero) adds nothing: the whole-map
 /// prediction is the fitted prior's floored distribution exactly, for both
 /// priors and both network families, however the windows overlap.
@@ -170,7 +213,15 @@ fn untrained_correction_reproduces_the_prior_exactly() {
             p.objective = cfg.objective;
             p.target_scale = TargetScale::Mean;
             p.priors = vec![fitted.clone()];
-            for stride in [4, 16] {
+            let stitchings = [
+                Stitching::default(),
+                Stitching {
+                    symmetries: Symmetry::ALL.to_vec(),
+                    taper: true,
+                },
+            ];
+            for (stride, stitching) in [4, 16].into_iter().zip(stitchings) {
+                p.stitching = stitching;
                 let windows = sliding_windows(32, 32, 16, stride).unwrap();
                 let (grids, _) = p.predict_scene(&test, &windows, 8).unwrap();
                 for (got, &want) in grids[0].data().iter().zip(q.data()) {

@@ -47,7 +47,11 @@ pub struct AblationArgs {
     semapp[:preset][/objective], uniform, class-prior, log-linear (multi-scale class context, fitted by\n\
     maximum likelihood on the fold's training maps).\n\
     Objectives: paper (default), poisson, poisson+class-prior, poisson+log-linear (see `semapp train --help`),\n\
-    e.g. semapp2/poisson+log-linear. Every report has an information-gain column: KL(class prior) - KL(method).\n\
+    e.g. semapp2/poisson+log-linear. Options after a network: @tta (predict each window under the 8\n\
+    symmetries of the square, averaged), @taper (weight overlapping windows towards their centres), @ensN\n\
+    (N networks from consecutive seeds, their distributions averaged), @seedK (seeds start at seed + K), e.g.\n\
+    semapp2/poisson+log-linear@ens3@tta. Variants share training runs: adding @tta to a finished run only predicts.\n\
+    Every report has an information-gain column: KL(class prior) - KL(method).\n\
     CPU-sized defaults as `semapp train` (12 epochs, 24 windows per map); --paper for the paper's sizes.\n\
     A killed run resumes from its finished (fold, method) pairs when started again with the same arguments.\n\n\
     Example:\n  semapp eval crossval --data data/sdd13 --models semapp2,mae-semapp2,semapp,uniform,class-prior \\\n    \

@@ -17,7 +17,7 @@ use semapp_core::import::{import_map, ImportOptions, MapSource};
 use semapp_core::metrics::{score, GroundDistance};
 use semapp_core::models::{device_by_name, ModelKind, ModelSpec};
 use semapp_core::objective::{Objective, TargetScale};
-use semapp_core::predict::Predictor;
+use semapp_core::predict::{Predictor, Stitching};
 use semapp_core::rendering::{render_comparison, render_heatmap};
 use semapp_core::semantics::ClassSet;
 use semapp_core::train::{EpochRecord, Recipe, Selection, TrainConfig, TrainObserver, Trainer};
@@ -206,7 +206,7 @@ pub(crate) fn mask_ratio(s: &str) -> std::result::Result<f64, String> {
     }
 }
 
-fn positive(s: &str) -> std::result::Result<f64, String> {
+pub(crate) fn positive(s: &str) -> std::result::Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v > 0.0 && v.is_finite() => Ok(v),
         _ => Err(format!("\"{s}\" is not a positive number")),
@@ -314,6 +314,15 @@ pub struct PredictArgs {
     /// The paper's placement instead: this many random crops (it used 200).
     #[arg(long)]
     pub random_crops: Option<usize>,
+    /// Test-time augmentation: predict every window under the 8 rotations
+    /// and mirrorings of the square, and average (8x the work; a little
+    /// closer to the truth on SDD, see docs/results/sdd13-context).
+    #[arg(long)]
+    pub tta: bool,
+    /// Weight overlapping windows towards their centres, where they see
+    /// the most context, instead of equally.
+    #[arg(long)]
+    pub taper: bool,
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
     /// Use the last epoch's weights instead of the best.
@@ -551,7 +560,14 @@ pub fn train(args: TrainArgs) -> Result<()> {
 
 pub fn predict(args: PredictArgs) -> Result<()> {
     let device = args.device.device()?;
-    let predictor = Predictor::load(&args.run, args.last, device)?;
+    let predictor = Predictor::load(&args.run, args.last, device)?.with_stitching(Stitching {
+        symmetries: if args.tta {
+            Symmetry::ALL.to_vec()
+        } else {
+            Vec::new()
+        },
+        taper: args.taper,
+    });
     let scene = match (&args.data, &args.scene, &args.map) {
         (Some(d), Some(s), _) => Scene::read(&d.join(s))?,
         (None, _, Some(map)) => {

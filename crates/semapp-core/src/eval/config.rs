@@ -10,6 +10,7 @@ use crate::dataset::Target;
 use crate::metrics::GroundDistance;
 use crate::models::ModelKind;
 use crate::objective::{Objective, TargetScale};
+use crate::predict::Stitching;
 use crate::train::{Recipe, Selection};
 
 /// A method name that does not parse.
@@ -28,6 +29,17 @@ pub enum Method {
         /// What it is trained against (the paper's loss by default).
         #[serde(default)]
         objective: Objective,
+        /// How its windows are combined into the test map.
+        #[serde(default)]
+        stitching: Stitching,
+        /// Networks trained with seeds `seed`, `seed + 1`, ... whose
+        /// predicted distributions are averaged (1: a single network).
+        #[serde(default = "one")]
+        members: usize,
+        /// Added to the seed of every member (`@seedK`: another draw of
+        /// the same network, to measure the spread between seeds).
+        #[serde(default)]
+        seed_offset: usize,
     },
     /// Uniform prior over walkable cells.
     Uniform,
@@ -37,18 +49,57 @@ pub enum Method {
     LogLinear,
 }
 
+fn one() -> usize {
+    1
+}
+
 impl Method {
-    /// `semapp2[:preset][/objective]`, `mae-semapp2[:preset][/objective]`,
-    /// `semapp[:preset][/objective]`, `uniform`, `class-prior`, `log-linear`.
+    /// `semapp2[:preset][/objective][@option...]`, the same for
+    /// `mae-semapp2` and `semapp`; `uniform`, `class-prior`, `log-linear`.
     /// Objectives: `paper` (the default), `poisson`, `poisson+class-prior`,
-    /// `poisson+log-linear` (see [`Objective`]).
+    /// `poisson+log-linear` (see [`Objective`]). Options: `@tta` (predict
+    /// every window under the 8 symmetries of the square and average),
+    /// `@taper` (weight overlapping windows towards their centres), `@ensN`
+    /// (N networks from consecutive seeds, their distributions averaged),
+    /// `@seedK` (seeds start at `seed + K`).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
+        let mut parts = spec.split('@');
+        let spec = parts.next().unwrap_or_default();
+        let mut stitching = Stitching::default();
+        let mut members = 1;
+        let mut seed_offset = 0;
+        for option in parts {
+            match option {
+                "tta" => stitching.symmetries = Symmetry::ALL.to_vec(),
+                "taper" => stitching.taper = true,
+                o => match (
+                    o.strip_prefix("ens").map(str::parse::<usize>),
+                    o.strip_prefix("seed").map(str::parse::<usize>),
+                ) {
+                    (Some(Ok(n)), _) if n >= 2 => members = n,
+                    (_, Some(Ok(k))) => seed_offset = k,
+                    _ => {
+                        return Err(ParseMethodError(format!(
+                            "unknown option \"@{o}\" in \"{spec}\": use @tta, @taper, @ensN \
+                             (N >= 2 networks) or @seedK"
+                        )))
+                    }
+                },
+            }
+        }
         let (spec, objective) = match spec.split_once('/') {
             Some((s, o)) => (s, o.parse().map_err(ParseMethodError)?),
             None => (spec, Objective::Paper),
         };
         let (name, preset) = spec.split_once(':').unwrap_or((spec, ""));
         match name {
+            "uniform" | "class-prior" | "log-linear"
+                if stitching != Stitching::default() || members > 1 || seed_offset > 0 =>
+            {
+                Err(ParseMethodError(format!(
+                    "{name} is not a network: @tta, @taper, @ensN and @seedK apply to networks only"
+                )))
+            }
             "uniform" => Ok(Method::Uniform),
             "class-prior" => Ok(Method::ClassPrior),
             "log-linear" => Ok(Method::LogLinear),
@@ -73,8 +124,45 @@ impl Method {
                         0.0
                     },
                     objective,
+                    stitching,
+                    members,
+                    seed_offset,
                 })
             }
+        }
+    }
+
+    /// The name of the training run behind member `k` of this method: the
+    /// single network's run for seed offset 0, `...-seedN` for offset N, so
+    /// every stitching, ensemble and seed variant reuses the finished runs
+    /// of the others instead of training again.
+    pub fn run_label(&self, k: usize) -> String {
+        let offset = match self {
+            Method::Network { seed_offset, .. } => *seed_offset,
+            _ => 0,
+        };
+        let base = match self {
+            Method::Network {
+                kind,
+                preset,
+                mask_ratio,
+                objective,
+                ..
+            } => Method::Network {
+                kind: *kind,
+                preset: preset.clone(),
+                mask_ratio: *mask_ratio,
+                objective: *objective,
+                stitching: Stitching::default(),
+                members: 1,
+                seed_offset: 0,
+            }
+            .label(),
+            other => other.label(),
+        };
+        match offset + k {
+            0 => base,
+            n => format!("{base}-seed{n}"),
         }
     }
 
@@ -89,6 +177,9 @@ impl Method {
                 preset,
                 mask_ratio,
                 objective,
+                stitching,
+                members,
+                seed_offset,
             } => {
                 let base = match kind {
                     ModelKind::MaeSemapp2 => {
@@ -99,7 +190,7 @@ impl Method {
                     }
                     _ => format!("{kind}-{preset}"),
                 };
-                match objective {
+                let mut label = match objective {
                     Objective::Paper => base,
                     Objective::Poisson { prior: None } => format!("{base}-poisson"),
                     Objective::Poisson {
@@ -108,7 +199,20 @@ impl Method {
                     Objective::Poisson {
                         prior: Some(PriorKind::LogLinear),
                     } => format!("{base}-poisson-ll"),
+                };
+                if !stitching.symmetries.is_empty() {
+                    label.push_str("-tta");
                 }
+                if stitching.taper {
+                    label.push_str("-taper");
+                }
+                if *members > 1 {
+                    label.push_str(&format!("-ens{members}"));
+                }
+                if *seed_offset > 0 {
+                    label.push_str(&format!("-seed{seed_offset}"));
+                }
+                label
             }
         }
     }

@@ -210,8 +210,10 @@ pub fn run_crossval(
                     preset,
                     mask_ratio,
                     objective,
+                    stitching,
+                    members,
+                    seed_offset,
                 } => {
-                    let run_dir = fold_dir.join(&label);
                     let spec = ModelSpec::new(
                         *kind,
                         preset,
@@ -221,56 +223,47 @@ pub fn run_crossval(
                         cfg.patch,
                         *mask_ratio,
                     )?;
-                    let tc = TrainConfig {
-                        model: spec,
-                        recipe: if *kind == ModelKind::Semapp {
-                            cfg.cnn_recipe.clone()
-                        } else {
-                            cfg.vit_recipe.clone()
-                        },
-                        crops: cfg.crops.clone(),
-                        symmetries: cfg.symmetries.clone(),
-                        val_crops_per_scene: cfg.val_crops_per_scene,
-                        target_scale: cfg.target_scale,
-                        train_scenes: train.clone(),
-                        val_scenes: val.clone(),
-                        seed: cfg.seed,
-                        dataset: cfg.dataset.clone(),
-                        objective: *objective,
-                        selection: match objective {
-                            Objective::Paper => Selection::ValLoss,
-                            Objective::Poisson { .. } => cfg.selection,
-                        },
-                        val_stride: cfg.stride,
-                        loglinear: cfg.loglinear.clone(),
-                    };
-                    let tc = match objective {
-                        Objective::Paper => tc,
-                        Objective::Poisson { .. } => TrainConfig {
-                            target_scale: TargetScale::Mean,
-                            // Windows nobody crossed teach "nobody walks here".
-                            crops: CropSampler {
-                                min_mass: -1.0,
-                                ..tc.crops
-                            },
-                            ..tc
-                        },
-                    };
-                    let trainer = if run_dir.join("config.json").exists() {
-                        Trainer::open(&run_dir, device.clone())?
-                    } else {
-                        Trainer::create(tc, &run_dir, device.clone())?
-                    };
-                    curve = trainer.run(scenes, observer)?.history;
-                    let predictor = Predictor::load(&run_dir, false, device.clone())?;
                     let size = cfg.crop_size;
                     let (w, h) = (test.meta.width.max(size), test.meta.height.max(size));
                     let windows = sliding_windows(w, h, size, cfg.stride)?;
-                    let (grids, _) = predictor.predict_scene(test, &windows, 32)?;
-                    grids
-                        .into_iter()
-                        .next()
-                        .unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height))
+                    let mut mean: Option<Grid> = None;
+                    for k in 0..*members {
+                        let run_dir = fold_dir.join(method.run_label(k));
+                        let seed = (seed_offset + k) as u64;
+                        let tc = network_config(cfg, &spec, *objective, &train, &val, seed);
+                        let trainer = if run_dir.join("config.json").exists() {
+                            Trainer::open(&run_dir, device.clone())?
+                        } else {
+                            Trainer::create(tc, &run_dir, device.clone())?
+                        };
+                        let history = trainer.run(scenes, observer)?.history;
+                        if k == 0 {
+                            curve = history;
+                        }
+                        let predictor = Predictor::load(&run_dir, false, device.clone())?
+                            .with_stitching(stitching.clone());
+                        let (grids, _) = predictor.predict_scene(test, &windows, 32)?;
+                        let g = grids
+                            .into_iter()
+                            .next()
+                            .unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height));
+                        // Members' distributions (or speeds) are averaged:
+                        // the mixture's KL is at most the members' mean KL.
+                        mean = Some(match mean {
+                            None => g,
+                            Some(mut m) => {
+                                for (a, b) in m.data_mut().iter_mut().zip(g.data()) {
+                                    *a += b;
+                                }
+                                m
+                            }
+                        });
+                    }
+                    let mut g =
+                        mean.unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height));
+                    let n = (*members).max(1) as f32;
+                    g.data_mut().iter_mut().for_each(|v| *v /= n);
+                    g
                 }
             };
             let metrics = if cfg.target.is_distribution() {
@@ -318,6 +311,56 @@ pub fn run_crossval(
     Ok(report)
 }
 
+/// The training run of ensemble member `k` of a network in one fold (member
+/// `k` draws its initialisation, batches and crops from `seed + k`).
+fn network_config(
+    cfg: &CrossvalConfig,
+    spec: &ModelSpec,
+    objective: Objective,
+    train: &[String],
+    val: &[String],
+    k: u64,
+) -> TrainConfig {
+    let tc = TrainConfig {
+        model: spec.clone(),
+        recipe: if spec.kind == ModelKind::Semapp {
+            cfg.cnn_recipe.clone()
+        } else {
+            cfg.vit_recipe.clone()
+        },
+        crops: CropSampler {
+            seed: cfg.crops.seed.wrapping_add(k),
+            ..cfg.crops.clone()
+        },
+        symmetries: cfg.symmetries.clone(),
+        val_crops_per_scene: cfg.val_crops_per_scene,
+        target_scale: cfg.target_scale,
+        train_scenes: train.to_vec(),
+        val_scenes: val.to_vec(),
+        seed: cfg.seed.wrapping_add(k),
+        dataset: cfg.dataset.clone(),
+        objective,
+        selection: match objective {
+            Objective::Paper => Selection::ValLoss,
+            Objective::Poisson { .. } => cfg.selection,
+        },
+        val_stride: cfg.stride,
+        loglinear: cfg.loglinear.clone(),
+    };
+    match objective {
+        Objective::Paper => tc,
+        Objective::Poisson { .. } => TrainConfig {
+            target_scale: TargetScale::Mean,
+            // Windows nobody crossed teach "nobody walks here".
+            crops: CropSampler {
+                min_mass: -1.0,
+                ..tc.crops
+            },
+            ..tc
+        },
+    }
+}
+
 /// Refuses to reuse a network's finished or started training run in `out`
 /// whose recipe differs from the one `cfg` gives its family.
 fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
@@ -326,7 +369,7 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
     };
     let folds: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
     for m in &cfg.methods {
-        let Method::Network { kind, .. } = m else {
+        let Method::Network { kind, members, .. } = m else {
             continue;
         };
         let (recipe, family) = if *kind == ModelKind::Semapp {
@@ -334,8 +377,11 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
         } else {
             (&cfg.vit_recipe, "ViT")
         };
-        for d in &folds {
-            let path = d.join(m.label()).join("config.json");
+        for (d, k) in folds
+            .iter()
+            .flat_map(|d| (0..*members).map(move |k| (d, k)))
+        {
+            let path = d.join(m.run_label(k)).join("config.json");
             if !path.exists() {
                 continue;
             }
