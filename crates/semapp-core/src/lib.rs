@@ -13,6 +13,7 @@ pub mod baselines;
 pub mod crops;
 pub mod dataset;
 pub mod eval;
+pub mod export;
 pub mod grid;
 pub mod import;
 pub mod io;

@@ -3,6 +3,7 @@
 mod demo;
 mod evaluate;
 mod example;
+mod export;
 mod inspect;
 mod learn;
 mod simulate;
@@ -54,6 +55,8 @@ enum Command {
     Train(learn::TrainArgs),
     /// Predict whole-map priors with a trained model (and score them if the scene has ground truth).
     Predict(learn::PredictArgs),
+    /// Write a grid (ground truth or prediction) for robots: nav2 maps, nav2 filter masks, a ROS bag.
+    Export(export::ExportArgs),
     /// Evaluate methods: leave-one-map-out cross-validation with baselines and reports.
     #[command(subcommand)]
     Eval(evaluate::EvalCommand),
@@ -443,6 +446,7 @@ fn main() -> Result<()> {
         Command::Score(args) => inspect::run_score(args),
         Command::Train(args) => learn::train(args),
         Command::Predict(args) => learn::predict(args),
+        Command::Export(args) => export::run(args),
         Command::Eval(cmd) => evaluate::run(cmd),
         Command::Example(args) => example::run(args),
         Command::Sim(args) => simulate::run(args),

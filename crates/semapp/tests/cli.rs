@@ -469,3 +469,97 @@ fn bad_training_settings_are_refused_before_any_work() {
         assert!(!out.exists(), "{flag} {value}: a run directory was made");
     }
 }
+
+#[test]
+fn export_refuses_bad_input_before_writing_anything() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ex = tmp.path().join("ex");
+    assert!(semapp(&["example", "--out", s(&ex)]).status.success());
+    let data = ex.join("dataset");
+    let out = tmp.path().join("ros");
+    let missing = tmp.path().join("nowhere.npy");
+    let bad_grid = tmp.path().join("cube.npy");
+    semapp_core::dataset::write_npy(&bad_grid, &[2, 2, 2], &[0.0; 8]).unwrap();
+    let nan_grid = tmp.path().join("nan.npy");
+    semapp_core::dataset::write_npy(&nan_grid, &[1, 2], &[0.5, f32::NAN]).unwrap();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec!["--grid", s(&missing), "--resolution", "0.4"],
+            "nowhere.npy",
+        ),
+        (
+            vec!["--grid", s(&bad_grid), "--resolution", "0.4"],
+            "[2, 2, 2]",
+        ),
+        (
+            vec!["--grid", s(&nan_grid), "--resolution", "0.4"],
+            "col 1, row 0",
+        ),
+        (vec!["--grid", s(&nan_grid)], "--resolution"),
+        (vec!["--grid", s(&nan_grid), "--resolution", "-1"], "-1"),
+        (
+            vec![
+                "--data",
+                s(&data),
+                "--scene",
+                "tiny-courtyard",
+                "--origin",
+                "1,2",
+            ],
+            "x,y,yaw",
+        ),
+        (
+            vec![
+                "--data",
+                s(&data),
+                "--scene",
+                "tiny-courtyard",
+                "--max-value",
+                "101",
+            ],
+            "101",
+        ),
+        (
+            vec![
+                "--data",
+                s(&data),
+                "--scene",
+                "tiny-courtyard",
+                "--quantile",
+                "0",
+            ],
+            "quantile",
+        ),
+        (vec!["--data", s(&data), "--scene", "nowhere"], "nowhere"),
+    ];
+    for (args, says) in cases {
+        let mut all = vec!["export", "--format", "map-server", "--out", s(&out)];
+        all.extend(args.iter());
+        let o = semapp(&all);
+        let t = text(&o);
+        assert!(!o.status.success(), "{all:?} succeeded: {t}");
+        assert!(t.contains(says), "{all:?}: {t}");
+        assert!(!out.exists(), "{all:?} left {}", out.display());
+    }
+    // The same scene exports, and says what it wrote.
+    let o = semapp(&[
+        "export",
+        "--format",
+        "rosbag",
+        "--data",
+        s(&data),
+        "--scene",
+        "tiny-courtyard",
+        "--targets",
+        "occupancy,speed",
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("/semapp/tiny_courtyard_speed"),
+        "{}",
+        text(&o)
+    );
+    assert!(out.join("tiny_courtyard.bag").is_file());
+}
