@@ -59,7 +59,7 @@ if [ ! -x "$PY" ]; then
     echo "== creating $VENV (PyTorch from PyPI: several GB, first run only)"
     python3 -m venv "$VENV"
 fi
-if ! "$PY" -c "import torch, numpy, ot, pandas" 2>/dev/null; then
+if ! "$PY" -c "import torch, numpy, ot, pandas, safetensors" 2>/dev/null; then
     "$VENV/bin/pip" install -q -r bench/pytorch/requirements.txt
 fi
 

@@ -1,14 +1,18 @@
 """PyTorch reference implementations of semapp's networks, layer for layer.
 
 These mirror `crates/semapp-core/src/models/{vit,densenet}.rs` so that the same
-weights give the same outputs (see `parity.py`). Module and parameter names
-follow the Rust field names; the differences in parameter storage are:
+weights give the same outputs (see `parity.py`). The ViT's module and
+parameter names are those of MAE's `models_mae.py` (`patch_embed.proj`,
+`blocks.N.mlp.fc1`, ...), so `semapp weights export` files load with
+`load_state_dict`; the CNN's follow the Rust field names. The differences
+from burn's own parameter storage, undone by `load_burn_params` (and by
+`semapp weights export`), are:
 
 * burn's `Linear.weight` is `[d_in, d_out]` (PyTorch: `[d_out, d_in]`),
 * burn's norms call their affine parameters `gamma` / `beta`
-  (PyTorch: `weight` / `bias`).
-
-`load_burn_params` applies both when loading an export of the Rust model.
+  (PyTorch: `weight` / `bias`),
+* burn's ViT holds the patch convolution and the MLP layers directly
+  (`patch_embed`, `blocks.N.fc1`).
 
 semapp2 (ViT, MAE layout):
   conv patch embedding (kernel = stride = patch, bias), fixed 2-D sin-cos
@@ -28,6 +32,8 @@ semapp (CNN-31 FC-DenseNet):
   skip ([up, skip] order); 1x1 head to 2 channels per target, softmax over
   each pair, channel 0 of each pair is the prediction.
 """
+
+import re
 
 import numpy as np
 import torch
@@ -77,6 +83,25 @@ class SelfAttention(nn.Module):
         return self.proj(out.transpose(1, 2).reshape(b, n, d))
 
 
+class Mlp(nn.Module):
+    def __init__(self, dim, hidden):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x):
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+class PatchEmbed(nn.Module):
+    def __init__(self, in_channels, dim, patch):
+        super().__init__()
+        self.proj = nn.Conv2d(in_channels, dim, patch, stride=patch)
+
+    def forward(self, x):
+        return self.proj(x)
+
+
 class Block(nn.Module):
     def __init__(self, dim, heads, mlp_ratio):
         super().__init__()
@@ -84,12 +109,11 @@ class Block(nn.Module):
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
         self.attn = SelfAttention(dim, heads)
         self.norm2 = nn.LayerNorm(dim, eps=1e-6)
-        self.fc1 = nn.Linear(dim, hidden)
-        self.fc2 = nn.Linear(hidden, dim)
+        self.mlp = Mlp(dim, hidden)
 
     def forward(self, x):
         x = x + self.attn(self.norm1(x))
-        return x + self.fc2(F.gelu(self.fc1(self.norm2(x))))
+        return x + self.mlp(self.norm2(x))
 
 
 class Vit(nn.Module):
@@ -99,7 +123,7 @@ class Vit(nn.Module):
         self.patch = patch
         self.grid = img_size // patch
         self.out_channels = out_channels
-        self.patch_embed = nn.Conv2d(in_channels, d, patch, stride=patch)
+        self.patch_embed = PatchEmbed(in_channels, d, patch)
         self.cls_token = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.register_buffer("pos_embed", torch.from_numpy(sincos_2d(d, self.grid))[None])
         self.blocks = nn.ModuleList([Block(d, heads, mlp) for _ in range(depth)])
@@ -237,11 +261,13 @@ def loss(kind, pred, target):
 
 
 def torch_name(burn_name):
-    """burn parameter path -> PyTorch state_dict key."""
+    """burn parameter path -> PyTorch state_dict key (MAE's names for the ViT)."""
     parts = burn_name.split(".")
     last = parts[-1]
     last = {"gamma": "weight", "beta": "bias"}.get(last, last)
-    return ".".join(parts[:-1] + [last])
+    name = ".".join(parts[:-1] + [last])
+    name = re.sub(r"^patch_embed\.(weight|bias)$", r"patch_embed.proj.\1", name)
+    return re.sub(r"^(decoder_blocks|blocks)\.(\d+)\.(fc[12])\.", r"\1.\2.mlp.\3.", name)
 
 
 def load_burn_params(model, tensors):
@@ -278,8 +304,23 @@ def load_burn_params(model, tensors):
     return used
 
 
+def load_safetensors(model, path):
+    """Loads a `semapp weights export` file (or parity's `weights.safetensors`)
+    with `load_state_dict`: every key must fit; only BatchNorm's
+    `num_batches_tracked` (which burn does not keep) may be absent."""
+    from safetensors.torch import load_file
+
+    missing, unexpected = model.load_state_dict(load_file(str(path)), strict=False)
+    missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+    if missing or unexpected:
+        raise KeyError(f"{path}: missing {missing}, unexpected {unexpected}")
+
+
 def count_params(model):
     return sum(p.numel() for p in model.parameters())
 
 
-__all__ = ["Vit", "DenseNet", "build", "loss", "load_burn_params", "sincos_2d", "count_params"]
+__all__ = [
+    "Vit", "DenseNet", "build", "loss", "load_burn_params", "load_safetensors", "sincos_2d",
+    "count_params",
+]

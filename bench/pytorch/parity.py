@@ -2,10 +2,12 @@
 """Numerical parity between semapp (burn) and the PyTorch reference.
 
 `bench_semapp --export-parity --work DIR` writes, per model, every tensor of a
-seeded network (burn parameter paths, `.npy`), an input batch and the
-network's output in validation mode. This script loads the weights into
-`models.py`, runs the same input in eval mode and checks the largest absolute
-difference against a tolerance (default 1e-4). Exit status 1 on failure.
+seeded network (burn parameter paths, `.npy`), the same weights as
+`weights.safetensors` (`semapp weights export`'s format), an input batch and
+the network's output in validation mode. This script loads the weights into
+`models.py` both ways, runs the same input in eval mode and checks the
+largest absolute differences against a tolerance (default 1e-4). Exit
+status 1 on failure.
 
     python bench/pytorch/parity.py DIR/parity [--tol 1e-4] [--json out.json]
 """
@@ -32,14 +34,21 @@ def check(d: pathlib.Path, tol: float):
     with torch.no_grad():
         got = model(x).numpy()
     diff = float(np.abs(got - want).max())
+    # The same weights through `semapp weights export`'s file format.
+    st = models.build(manifest["kind"], manifest["preset"])
+    models.load_safetensors(st, d / "weights.safetensors")
+    st.eval()
+    with torch.no_grad():
+        st_diff = float(np.abs(st(x).numpy() - want).max())
     return {
         "model": f"{manifest['kind']} {manifest['preset']}",
         "tensors": len(tensors),
         "params": int(models.count_params(model)),
         "output_shape": list(want.shape),
         "max_abs_diff": diff,
+        "safetensors_max_abs_diff": st_diff,
         "tolerance": tol,
-        "ok": bool(diff < tol and got.shape == want.shape),
+        "ok": bool(diff < tol and st_diff < tol and got.shape == want.shape),
     }
 
 
@@ -54,7 +63,8 @@ def main():
     for r in results:
         status = "OK" if r["ok"] else "FAIL"
         print(f"parity {r['model']:<16} {r['params']:>9} params  max |burn - torch| = "
-              f"{r['max_abs_diff']:.3e}  (tol {r['tolerance']:g})  {status}")
+              f"{r['max_abs_diff']:.3e}, from safetensors {r['safetensors_max_abs_diff']:.3e}  "
+              f"(tol {r['tolerance']:g})  {status}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     if not results or not all(r["ok"] for r in results):

@@ -495,6 +495,9 @@ fn export_parity(dir: &Path, kind: ModelKind, preset: &str) -> Value {
         write_npy(&dir.join(format!("{name}.npy")), &dims, &data).expect("npy");
         names.push(name);
     }
+    // The same weights as `semapp weights export` writes them.
+    net.save_safetensors(&spec, &dir.join("weights.safetensors"), &[])
+        .expect("safetensors");
     let x = Tensor::<4>::random(
         [4, CHANNELS, CROP, CROP],
         Distribution::Uniform(0.0, 1.0),

@@ -319,3 +319,84 @@ fn configurations_that_cannot_train_are_refused() {
         assert!(!dir.exists(), "case {i} left a directory behind");
     }
 }
+
+/// A run leaves burn as a safetensors file and comes back as the same run:
+/// the same configuration and prior, and exactly the same predictions. A
+/// file from elsewhere (no run in its metadata) imports once told which
+/// network it holds.
+#[test]
+fn runs_round_trip_through_safetensors_exactly() {
+    use semapp_core::export::weights::{export_run, import_run, ForeignNetwork};
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let test = stripes("t", 1);
+    let windows = sliding_windows(32, 32, 16, 8).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    for (kind, preset, prior) in [
+        (ModelKind::Semapp2, "tiny", Some(PriorKind::LogLinear)),
+        (ModelKind::Semapp, "cnn31", None),
+    ] {
+        let run = tmp.path().join(format!("{kind}-run"));
+        let mut cfg = poisson_config(kind, preset, prior);
+        cfg.recipe.epochs = 1;
+        cfg.recipe.warmup_epochs = 0.0;
+        cfg.selection = Selection::ValLoss;
+        Trainer::create(cfg, &run, Device::flex())
+            .unwrap()
+            .run(&scenes, &Silent)
+            .unwrap();
+        let file = tmp.path().join(format!("{kind}.safetensors"));
+        export_run(&run, false, &file).unwrap();
+        let back = tmp.path().join(format!("{kind}-back"));
+        import_run(&file, &back, None).unwrap();
+        for f in ["config.json", "prior.json"] {
+            assert_eq!(
+                std::fs::read_to_string(run.join(f))
+                    .ok()
+                    .map(|s| s.trim().to_owned()),
+                std::fs::read_to_string(back.join(f))
+                    .ok()
+                    .map(|s| s.trim().to_owned()),
+                "{kind}: {f}"
+            );
+        }
+        let predict = |dir: &std::path::Path| {
+            let p = Predictor::load(dir, false, Device::flex()).unwrap();
+            p.predict_scene(&test, &windows, 8).unwrap().0.remove(0)
+        };
+        assert_eq!(predict(&run).data(), predict(&back).data(), "{kind}");
+        // A run is never replaced.
+        assert!(import_run(&file, &back, None).is_err());
+    }
+    // Weights without semapp's metadata: refused until the network is named.
+    let spec = ModelSpec::new(
+        ModelKind::Semapp2,
+        "tiny",
+        5,
+        vec![Target::Occupancy],
+        16,
+        4,
+        0.0,
+    )
+    .unwrap();
+    let net = spec.init(&Device::flex()).unwrap();
+    let bare = tmp.path().join("bare.safetensors");
+    net.save_safetensors(&spec, &bare, &[]).unwrap();
+    let dir = tmp.path().join("foreign");
+    let e = import_run(&bare, &dir, None).unwrap_err().to_string();
+    assert!(
+        e.contains("bare.safetensors") && e.contains("--model"),
+        "{e}"
+    );
+    assert!(!dir.exists());
+    let foreign = ForeignNetwork {
+        spec: spec.clone(),
+        crop_size: 16,
+    };
+    import_run(&bare, &dir, Some(foreign)).unwrap();
+    let direct = Predictor::new(spec, net, 16, Device::flex());
+    let imported = Predictor::load(&dir, false, Device::flex()).unwrap();
+    let (a, _) = direct.predict_map(&test.semantics, &windows, 8).unwrap();
+    let (b, _) = imported.predict_map(&test.semantics, &windows, 8).unwrap();
+    assert_eq!(a[0].data(), b[0].data());
+}

@@ -7,6 +7,7 @@ mod export;
 mod inspect;
 mod learn;
 mod simulate;
+mod weights;
 
 use std::path::{Path, PathBuf};
 
@@ -57,6 +58,9 @@ enum Command {
     Predict(learn::PredictArgs),
     /// Write a grid (ground truth or prediction) for robots: nav2 maps, nav2 filter masks, a ROS bag.
     Export(export::ExportArgs),
+    /// A run's weights to and from safetensors files for PyTorch.
+    #[command(subcommand)]
+    Weights(weights::WeightsCommand),
     /// Evaluate methods: leave-one-map-out cross-validation with baselines and reports.
     #[command(subcommand)]
     Eval(evaluate::EvalCommand),
@@ -447,6 +451,7 @@ fn main() -> Result<()> {
         Command::Train(args) => learn::train(args),
         Command::Predict(args) => learn::predict(args),
         Command::Export(args) => export::run(args),
+        Command::Weights(cmd) => weights::run(cmd),
         Command::Eval(cmd) => evaluate::run(cmd),
         Command::Example(args) => example::run(args),
         Command::Sim(args) => simulate::run(args),

@@ -265,6 +265,39 @@ fn train_predict_and_crossval_on_the_example_map() {
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("spatial EMD"), "{}", text(&o));
     assert!(pred.join("left_occupancy.npy").is_file());
+    // The run through a safetensors file and back predicts the same map,
+    // with test-time symmetries too.
+    let st = tmp.path().join("run.safetensors");
+    let back = tmp.path().join("run-back");
+    let o = semapp(&["weights", "export", "--run", s(&run), "--out", s(&st)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = semapp(&["weights", "import", s(&st), "--out", s(&back)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = semapp(&["weights", "import", s(&st), "--out", s(&back)]);
+    assert!(!o.status.success() && text(&o).contains("already holds a run"));
+    for (dir, out) in [(&run, "pred-tta"), (&back, "pred-back")] {
+        let o = semapp(&[
+            "predict",
+            "--run",
+            s(dir),
+            "--data",
+            s(&ds),
+            "--scene",
+            "left",
+            "--tta",
+            "--out",
+            s(&tmp.path().join(out)),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+    }
+    let read = |out: &str| std::fs::read(tmp.path().join(out).join("left_occupancy.npy")).unwrap();
+    assert_eq!(read("pred-tta"), read("pred-back"));
+    let o = semapp(&["weights", "export", "--run", s(&ds), "--out", s(&st)]);
+    assert!(
+        !o.status.success() && text(&o).contains("config.json"),
+        "{}",
+        text(&o)
+    );
     let cv = tmp.path().join("cv");
     let mut args = vec![
         "eval",

@@ -1,6 +1,7 @@
-//! Grids in the formats robot stacks load: nav2 `map_server` maps, nav2
-//! costmap-filter masks (speed limits, preferred lanes) and ROS 1 bags of
-//! `nav_msgs/OccupancyGrid` messages.
+//! What leaves semapp for other tools: grids in the formats robot stacks
+//! load (nav2 `map_server` maps, nav2 costmap-filter masks for speed limits
+//! and preferred lanes, ROS 1 bags of `nav_msgs/OccupancyGrid` messages),
+//! and trained runs' weights as safetensors files for PyTorch ([`weights`]).
 //!
 //! Every format holds occupancy-grid values: integers 0..=100 per cell (-1,
 //! unknown, is never written). [`CellValues`] turns a prior into them; the
@@ -10,6 +11,7 @@
 
 pub mod nav2;
 pub mod rosbag;
+pub mod weights;
 
 use crate::grid::Grid;
 use crate::io::IoError;

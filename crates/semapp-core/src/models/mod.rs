@@ -4,6 +4,7 @@
 //! default, wgpu or CUDA with the matching features).
 
 pub mod densenet;
+pub mod safetensors;
 pub mod vit;
 
 use std::path::Path;
