@@ -435,3 +435,63 @@ fn an_ensemble_averages_its_members_and_shares_their_runs() {
     };
     assert!(seconds("semapp2-tiny-poisson-ll") < seconds("semapp2-tiny-poisson-ll-ens2"));
 }
+
+/// Folds run as separate tasks into one directory (as a Slurm array does),
+/// at the same time, merge into the report one sequential run writes; a
+/// fold another task holds is refused, and a merge names what is missing.
+#[test]
+fn concurrent_fold_tasks_merge_into_the_sequential_report() {
+    use semapp_core::eval::crossval::{merge_report, run_fold};
+    let mut cfg = config();
+    cfg.methods = vec![Method::Uniform, Method::ClassPrior, Method::LogLinear];
+    cfg.folds = vec!["a".into(), "b".into(), "c".into(), "d".into()];
+    let scenes = vec![
+        stripes("a", 0),
+        stripes("b", 3),
+        stripes("c", 6),
+        stripes("d", 8),
+    ];
+    let tmp = tempfile::tempdir().unwrap();
+    let whole = run_crossval(
+        &cfg,
+        &scenes,
+        &tmp.path().join("whole"),
+        Device::flex(),
+        &Quiet,
+    )
+    .unwrap();
+    let shared = tmp.path().join("shared");
+    run_fold(&cfg, &scenes, &shared, 0, Device::flex(), &Quiet).unwrap();
+    let e = merge_report(&shared, false).unwrap_err().to_string();
+    assert!(e.contains("9 of 12") && e.contains("b/uniform"), "{e}");
+    assert_eq!(merge_report(&shared, true).unwrap().per_map.len(), 3);
+    // Fold 1 is held by "another task": refused, nothing written for it.
+    let fold_dir = shared.join("folds/b");
+    std::fs::create_dir_all(&fold_dir).unwrap();
+    let held = std::fs::File::create(fold_dir.join(".lock")).unwrap();
+    held.lock().unwrap();
+    let e = run_fold(&cfg, &scenes, &shared, 1, Device::flex(), &Quiet)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("another process"), "{e}");
+    drop(held);
+    std::thread::scope(|s| {
+        for i in 1..4 {
+            let (cfg, scenes, shared) = (&cfg, &scenes, &shared);
+            s.spawn(move || run_fold(cfg, scenes, shared, i, Device::flex(), &Quiet).unwrap());
+        }
+    });
+    let merged = merge_report(&shared, false).unwrap();
+    let key = |r: &semapp_core::eval::report::CrossvalReport| {
+        r.per_map
+            .iter()
+            .map(|m| (m.test.clone(), m.method.clone(), format!("{:?}", m.metrics)))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(key(&merged), key(&whole));
+    assert_eq!(
+        format!("{:?}", merged.summary),
+        format!("{:?}", whole.summary)
+    );
+    assert!(run_fold(&cfg, &scenes, &shared, 4, Device::flex(), &Quiet).is_err());
+}

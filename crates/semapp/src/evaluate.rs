@@ -10,7 +10,8 @@ use crate::learn::{list, BarObserver};
 use semapp_core::baselines::LogLinearConfig;
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::eval::crossval::{
-    run_crossval, CrossvalConfig, CrossvalObserver, GroundDistanceName, GroupBy, Method,
+    merge_report, run_crossval, run_fold, CrossvalConfig, CrossvalObserver, GroundDistanceName,
+    GroupBy, Method,
 };
 use semapp_core::eval::report::{summary_table_header, MapResult};
 use semapp_core::models::ModelKind;
@@ -27,6 +28,16 @@ pub enum EvalCommand {
         --models mae-semapp2 --vary mask-ratio --values 0,0.25,0.5,0.75 --out results/ablation-mask"
     )]
     Ablation(AblationArgs),
+    /// Merge the finished (fold, method) results of a cross-validation directory into its
+    /// report (after `crossval --fold-index` tasks, e.g. a Slurm array).
+    #[command(after_help = "Example:\n  semapp eval report results/sdd13-occupancy")]
+    Report {
+        /// The cross-validation's output directory (its --out).
+        dir: PathBuf,
+        /// Report what is finished even while results are missing.
+        #[arg(long)]
+        partial: bool,
+    },
 }
 
 #[derive(Args, Clone)]
@@ -71,6 +82,10 @@ pub struct CrossvalArgs {
     /// Output directory (reports, figures, per-fold runs); rerun with the same arguments to resume.
     #[arg(long)]
     pub out: PathBuf,
+    /// Run only this fold (0-based, in --folds order) and write no report: one task of many
+    /// sharing --out (a Slurm array sets SLURM_ARRAY_TASK_ID); `semapp eval report` merges.
+    #[arg(long, env = "SLURM_ARRAY_TASK_ID")]
+    pub fold_index: Option<usize>,
     /// Test maps (default: every map with ground truth; maps smaller than a crop are
     /// predicted zero-padded, and never used for training).
     #[arg(long)]
@@ -119,6 +134,27 @@ impl CrossvalObserver for BarObserver {
 
 pub fn run(cmd: EvalCommand) -> Result<()> {
     match cmd {
+        EvalCommand::Crossval(a) if a.fold_index.is_some() => {
+            let start = Instant::now();
+            let results = crossval_fold(&a)?;
+            println!(
+                "fold done in {:.1} min: {} results in {}; `semapp eval report {}` merges them",
+                start.elapsed().as_secs_f64() / 60.0,
+                results.len(),
+                a.out.display(),
+                a.out.display()
+            );
+            Ok(())
+        }
+        EvalCommand::Report { dir, partial } => {
+            let report = merge_report(&dir, partial)?;
+            println!(
+                "{} results; report in {}",
+                report.per_map.len(),
+                dir.join("report.md").display()
+            );
+            Ok(())
+        }
         EvalCommand::Crossval(a) => {
             let start = Instant::now();
             let report = crossval(&a)?;
@@ -143,6 +179,12 @@ pub fn run(cmd: EvalCommand) -> Result<()> {
 }
 
 fn ablation(a: &AblationArgs) -> Result<()> {
+    if let Some(i) = a.base.fold_index {
+        bail!(
+            "--fold-index {i} (or SLURM_ARRAY_TASK_ID) runs one fold of one cross-validation: \
+             run each value of the ablation as its own `semapp eval crossval` array"
+        );
+    }
     let values = list(&a.values);
     if values.is_empty() {
         bail!("--values lists nothing");
@@ -227,6 +269,15 @@ fn loglinear_config(a: &CrossvalArgs) -> Result<LogLinearConfig> {
 }
 
 pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::CrossvalReport> {
+    let (cfg, scenes, device) = crossval_setup(a)?;
+    let progress = BarObserver::new();
+    Ok(run_crossval(&cfg, &scenes, &a.out, device, &progress)?)
+}
+
+/// The configuration, scenes and device a cross-validation's flags describe.
+fn crossval_setup(
+    a: &CrossvalArgs,
+) -> Result<(CrossvalConfig, Vec<Scene>, semapp_core::models::Device)> {
     let device = a.flags.device.device()?;
     let names = list_scenes(&a.data)?;
     let scenes: Vec<Scene> = names
@@ -279,6 +330,18 @@ pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::Cr
         selection: f.selection(),
         loglinear: loglinear_config(a)?,
     };
-    let progress = BarObserver::new();
-    Ok(run_crossval(&cfg, &scenes, &a.out, device, &progress)?)
+    Ok((cfg, scenes, device))
+}
+
+fn crossval_fold(a: &CrossvalArgs) -> Result<Vec<MapResult>> {
+    let (cfg, scenes, device) = crossval_setup(a)?;
+    let index = a.fold_index.unwrap_or_default();
+    Ok(run_fold(
+        &cfg,
+        &scenes,
+        &a.out,
+        index,
+        device,
+        &BarObserver::new(),
+    )?)
 }

@@ -26,6 +26,32 @@ fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
 
+/// The example map imported twice, as scenes "left" and "right" of `ds`.
+fn import_left_and_right(ds: &Path) {
+    let ex = example_dir();
+    for name in ["left", "right"] {
+        let o = semapp(&[
+            "import",
+            "map",
+            "--map",
+            s(&ex.join("tiny_colors.png")),
+            "--classes",
+            "sdd13",
+            "--shades",
+            s(&ex.join("tiny_shades.png")),
+            "--metres-per-pixel",
+            "0.1",
+            "--tracks",
+            s(&ex.join("tracks.csv")),
+            "--name",
+            name,
+            "--out",
+            s(ds),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+    }
+}
+
 #[test]
 fn example_runs_end_to_end() {
     let tmp = tempfile::tempdir().unwrap();
@@ -198,28 +224,7 @@ fn bad_input_fails_clearly_and_leaves_nothing() {
 fn train_predict_and_crossval_on_the_example_map() {
     let tmp = tempfile::tempdir().unwrap();
     let ds = tmp.path().join("ds");
-    let ex = example_dir();
-    for name in ["left", "right"] {
-        let o = semapp(&[
-            "import",
-            "map",
-            "--map",
-            s(&ex.join("tiny_colors.png")),
-            "--classes",
-            "sdd13",
-            "--shades",
-            s(&ex.join("tiny_shades.png")),
-            "--metres-per-pixel",
-            "0.1",
-            "--tracks",
-            s(&ex.join("tracks.csv")),
-            "--name",
-            name,
-            "--out",
-            s(&ds),
-        ]);
-        assert!(o.status.success(), "{}", text(&o));
-    }
+    import_left_and_right(&ds);
     let small = [
         "--epochs",
         "1",
@@ -595,4 +600,74 @@ fn export_refuses_bad_input_before_writing_anything() {
         text(&o)
     );
     assert!(out.join("tiny_courtyard.bag").is_file());
+}
+
+#[test]
+fn crossval_folds_as_concurrent_array_tasks_merge_like_one_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = tmp.path().join("ds");
+    import_left_and_right(&ds);
+    let args = |out: &Path| {
+        vec![
+            "eval".to_string(),
+            "crossval".into(),
+            "--data".into(),
+            s(&ds).into(),
+            "--models".into(),
+            "uniform,class-prior,log-linear".into(),
+            "--val".into(),
+            "0".into(),
+            "--out".into(),
+            s(out).into(),
+        ]
+    };
+    let seq = tmp.path().join("seq");
+    let o = semapp(&args(&seq).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", text(&o));
+    // Two array tasks at once, told their fold by Slurm's variable.
+    let par = tmp.path().join("par");
+    let tasks: Vec<_> = ["0", "1"]
+        .iter()
+        .map(|i| {
+            Command::new(env!("CARGO_BIN_EXE_semapp"))
+                .args(args(&par))
+                .env("SLURM_ARRAY_TASK_ID", i)
+                .stdout(std::process::Stdio::null())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for mut t in tasks {
+        assert!(t.wait().unwrap().success());
+    }
+    assert!(!par.join("report.json").exists(), "a task wrote the report");
+    let o = semapp(&["eval", "report", s(&par)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let per_map = |dir: &Path| {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap())
+                .unwrap();
+        v["per_map"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| (r["test"].clone(), r["method"].clone(), r["metrics"].clone()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(per_map(&seq), per_map(&par));
+    assert_eq!(per_map(&par).len(), 6);
+    let mut bad = args(&par);
+    bad.extend(["--fold-index".into(), "2".into()]);
+    let o = semapp(&bad.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(
+        !o.status.success() && text(&o).contains("folds 0..1"),
+        "{}",
+        text(&o)
+    );
+    let o = semapp(&["eval", "report", s(&ds)]);
+    assert!(
+        !o.status.success() && text(&o).contains("crossval.json"),
+        "{}",
+        text(&o)
+    );
 }

@@ -108,6 +108,90 @@ pub fn run_crossval(
     device: Device,
     observer: &dyn CrossvalObserver,
 ) -> Result<CrossvalReport> {
+    prepare(cfg, scenes, out)?;
+    let mut results = Vec::new();
+    for fi in 0..cfg.folds.len() {
+        results.extend(run_fold_at(cfg, scenes, out, fi, device.clone(), observer)?);
+    }
+    write_report(cfg, results, out)
+}
+
+/// Runs (or resumes) fold `index` of the cross-validation alone (`--fold-index`,
+/// e.g. one task of a Slurm array), beside other processes running other
+/// folds into the same `out`; [`merge_report`] makes the report once they
+/// are done. A fold is the unit: its methods share training runs.
+pub fn run_fold(
+    cfg: &CrossvalConfig,
+    scenes: &[Scene],
+    out: &Path,
+    index: usize,
+    device: Device,
+    observer: &dyn CrossvalObserver,
+) -> Result<Vec<MapResult>> {
+    if index >= cfg.folds.len() {
+        return Err(CrossvalError::Setup(format!(
+            "fold index {index}: this cross-validation has folds 0..{} ({})",
+            cfg.folds.len().saturating_sub(1),
+            cfg.folds.join(", ")
+        )));
+    }
+    prepare(cfg, scenes, out)?;
+    run_fold_at(cfg, scenes, out, index, device, observer)
+}
+
+/// The report of every (fold, method) result in `out` (as `run_crossval`
+/// writes it at its end), written to `report.json` and `report.md`.
+/// Refuses while results are missing, naming them, unless `partial`.
+pub fn merge_report(out: &Path, partial: bool) -> Result<CrossvalReport> {
+    let cfg_path = out.join("crossval.json");
+    if !cfg_path.is_file() {
+        return Err(CrossvalError::Setup(format!(
+            "{}: not found: is {} a cross-validation's output directory?",
+            cfg_path.display(),
+            out.display()
+        )));
+    }
+    let cfg: CrossvalConfig = read_json(&cfg_path)?;
+    let mut results = Vec::new();
+    let mut missing = Vec::new();
+    for test in &cfg.folds {
+        for m in &cfg.methods {
+            let path = out
+                .join("folds")
+                .join(test)
+                .join(format!("{}.json", m.label()));
+            if path.is_file() {
+                results.push(read_json::<MapResult>(&path)?);
+            } else {
+                missing.push(format!("{test}/{}", m.label()));
+            }
+        }
+    }
+    if !missing.is_empty() && !partial {
+        return Err(CrossvalError::Setup(format!(
+            "{} of {} (fold, method) results are not in {} yet: {}",
+            missing.len(),
+            cfg.folds.len() * cfg.methods.len(),
+            out.display(),
+            missing.join(", ")
+        )));
+    }
+    write_report(&cfg, results, out)
+}
+
+fn write_report(
+    cfg: &CrossvalConfig,
+    results: Vec<MapResult>,
+    out: &Path,
+) -> Result<CrossvalReport> {
+    let report = CrossvalReport::build(cfg, results);
+    write_json(&out.join("report.json"), &report)?;
+    crate::io::atomic_write(&out.join("report.md"), report.to_markdown().as_bytes())?;
+    Ok(report)
+}
+
+/// Checks (or records) the configuration in `out` and the test maps.
+fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).map_err(io(out))?;
     let cfg_path = out.join("crossval.json");
     if cfg_path.exists() {
@@ -135,6 +219,9 @@ pub fn run_crossval(
     check_recipes(cfg, out)?;
     write_json(&cfg_path, cfg)?;
     let find = |n: &str| scenes.iter().find(|s| s.meta.name == n);
+    if cfg.folds.is_empty() || cfg.methods.is_empty() {
+        return Err(CrossvalError::Setup("no fold or no method to run".into()));
+    }
     for t in &cfg.folds {
         let s = find(t)
             .ok_or_else(|| CrossvalError::Setup(format!("test map {t} not in the dataset")))?;
@@ -145,170 +232,187 @@ pub fn run_crossval(
             )));
         }
     }
+    Ok(())
+}
+
+/// One fold: every method on test map `cfg.folds[fi]`, resuming from the
+/// methods already finished. A lock on the fold's directory keeps a second
+/// process off it (the OS lifts it when a task dies; its finished results
+/// stay, each written whole).
+fn run_fold_at(
+    cfg: &CrossvalConfig,
+    scenes: &[Scene],
+    out: &Path,
+    fi: usize,
+    device: Device,
+    observer: &dyn CrossvalObserver,
+) -> Result<Vec<MapResult>> {
+    let find = |n: &str| scenes.iter().find(|s| s.meta.name == n);
     let figures = out.join("figures");
     std::fs::create_dir_all(&figures).map_err(io(&figures))?;
     let mut results = Vec::new();
-    for (fi, test_name) in cfg.folds.iter().enumerate() {
-        let test = find(test_name).ok_or_else(|| {
-            CrossvalError::Setup(format!("test map {test_name} not in the dataset"))
-        })?;
-        let truth = test
-            .target(cfg.target)
-            .ok_or_else(|| CrossvalError::Setup(format!("{test_name}: no ground truth")))?;
-        let (train, val) = fold_split(cfg, scenes, test_name);
-        if train.is_empty() {
-            return Err(CrossvalError::Setup(format!(
-                "fold {test_name}: no training map left"
-            )));
-        }
-        let fold_dir = out.join("folds").join(test_name);
-        std::fs::create_dir_all(&fold_dir).map_err(io(&fold_dir))?;
-        let px = 4;
-        let sem_png = figures.join(format!("{test_name}_semantics.png"));
-        save_png(
-            &render_semantics(&test.semantics, &test.meta.class_set, px),
-            &sem_png,
-        )?;
-        save_png(
-            &render_heatmap(truth, px, None),
-            &figures.join(format!("{test_name}_truth.png")),
-        )?;
-        for method in &cfg.methods {
-            let label = method.label();
-            let res_path = fold_dir.join(format!("{label}.json"));
-            if res_path.exists() {
-                observer.on_task(fi, cfg.folds.len(), test_name, &label, true);
-                let mut r: MapResult = read_json(&res_path)?;
-                // Results written before learning curves were kept: the
-                // run's own state has them.
-                let state = fold_dir.join(&label).join("state.json");
-                if r.curve.is_empty() && state.exists() {
-                    r.curve = read_json::<RunState>(&state)?.history;
-                }
-                results.push(r);
-                continue;
-            }
-            observer.on_task(fi, cfg.folds.len(), test_name, &label, false);
-            let start = Instant::now();
-            let mut curve = Vec::new();
-            let prediction = match method {
-                Method::Uniform if cfg.target == Target::Speed => {
-                    let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
-                    mean_speed_prior(&refs, test)?
-                }
-                Method::Uniform => uniform_walkable_prior(test)?,
-                Method::ClassPrior => {
-                    let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
-                    ClassPrior::fit(&refs, cfg.target)?.predict(test)?
-                }
-                Method::LogLinear => {
-                    let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
-                    LogLinear::fit(&refs, cfg.target, &cfg.loglinear)?.predict(test)?
-                }
-                Method::Network {
-                    kind,
-                    preset,
-                    mask_ratio,
-                    objective,
-                    stitching,
-                    members,
-                    seed_offset,
-                } => {
-                    let spec = ModelSpec::new(
-                        *kind,
-                        preset,
-                        test.semantics.channels(),
-                        vec![cfg.target],
-                        cfg.crop_size,
-                        cfg.patch,
-                        *mask_ratio,
-                    )?;
-                    let size = cfg.crop_size;
-                    let (w, h) = (test.meta.width.max(size), test.meta.height.max(size));
-                    let windows = sliding_windows(w, h, size, cfg.stride)?;
-                    let mut mean: Option<Grid> = None;
-                    for k in 0..*members {
-                        let run_dir = fold_dir.join(method.run_label(k));
-                        let seed = (seed_offset + k) as u64;
-                        let tc = network_config(cfg, &spec, *objective, &train, &val, seed);
-                        let trainer = if run_dir.join("config.json").exists() {
-                            Trainer::open(&run_dir, device.clone())?
-                        } else {
-                            Trainer::create(tc, &run_dir, device.clone())?
-                        };
-                        let history = trainer.run(scenes, observer)?.history;
-                        if k == 0 {
-                            curve = history;
-                        }
-                        let predictor = Predictor::load(&run_dir, false, device.clone())?
-                            .with_stitching(stitching.clone());
-                        let (grids, _) = predictor.predict_scene(test, &windows, 32)?;
-                        let g = grids
-                            .into_iter()
-                            .next()
-                            .unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height));
-                        // Members' distributions (or speeds) are averaged:
-                        // the mixture's KL is at most the members' mean KL.
-                        mean = Some(match mean {
-                            None => g,
-                            Some(mut m) => {
-                                for (a, b) in m.data_mut().iter_mut().zip(g.data()) {
-                                    *a += b;
-                                }
-                                m
-                            }
-                        });
-                    }
-                    let mut g =
-                        mean.unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height));
-                    let n = (*members).max(1) as f32;
-                    g.data_mut().iter_mut().for_each(|v| *v /= n);
-                    g
-                }
-            };
-            let metrics = if cfg.target.is_distribution() {
-                MetricRow::from(&score(
-                    truth,
-                    &prediction,
-                    test.meta.cell_m,
-                    cfg.ground.into(),
-                )?)
-            } else {
-                MetricRow::from(&speed_errors(truth, &prediction)?)
-            };
-            let npy = fold_dir.join(format!("{label}.npy"));
-            write_npy(
-                &npy,
-                &[prediction.height() as u64, prediction.width() as u64],
-                prediction.data(),
-            )?;
-            save_png(
-                &render_heatmap(&prediction, px, None),
-                &figures.join(format!("{test_name}_{label}.png")),
-            )?;
-            save_png(
-                &render_comparison(truth, &prediction, px),
-                &figures.join(format!("{test_name}_{label}_vs_truth.png")),
-            )?;
-            let r = MapResult {
-                test: test_name.clone(),
-                method: label,
-                train: train.clone(),
-                val: val.clone(),
-                metrics,
-                seconds: start.elapsed().as_secs_f64(),
-                curve,
-            };
-            write_json(&res_path, &r)?;
-            observer.on_result(&r);
-            results.push(r);
-        }
+    let test_name = &cfg.folds[fi];
+    let test = find(test_name)
+        .ok_or_else(|| CrossvalError::Setup(format!("test map {test_name} not in the dataset")))?;
+    let truth = test
+        .target(cfg.target)
+        .ok_or_else(|| CrossvalError::Setup(format!("{test_name}: no ground truth")))?;
+    let (train, val) = fold_split(cfg, scenes, test_name);
+    if train.is_empty() {
+        return Err(CrossvalError::Setup(format!(
+            "fold {test_name}: no training map left"
+        )));
     }
-    let report = CrossvalReport::build(cfg, results);
-    write_json(&out.join("report.json"), &report)?;
-    let md = out.join("report.md");
-    std::fs::write(&md, report.to_markdown()).map_err(io(&md))?;
-    Ok(report)
+    let fold_dir = out.join("folds").join(test_name);
+    std::fs::create_dir_all(&fold_dir).map_err(io(&fold_dir))?;
+    let lock_path = fold_dir.join(".lock");
+    let lock = std::fs::File::create(&lock_path).map_err(io(&lock_path))?;
+    if let Err(e) = lock.try_lock() {
+        return Err(CrossvalError::Setup(format!(
+            "fold {test_name} is being run by another process ({}: {e})",
+            lock_path.display()
+        )));
+    }
+    let px = 4;
+    let sem_png = figures.join(format!("{test_name}_semantics.png"));
+    save_png(
+        &render_semantics(&test.semantics, &test.meta.class_set, px),
+        &sem_png,
+    )?;
+    save_png(
+        &render_heatmap(truth, px, None),
+        &figures.join(format!("{test_name}_truth.png")),
+    )?;
+    for method in &cfg.methods {
+        let label = method.label();
+        let res_path = fold_dir.join(format!("{label}.json"));
+        if res_path.exists() {
+            observer.on_task(fi, cfg.folds.len(), test_name, &label, true);
+            let mut r: MapResult = read_json(&res_path)?;
+            // Results written before learning curves were kept: the
+            // run's own state has them.
+            let state = fold_dir.join(&label).join("state.json");
+            if r.curve.is_empty() && state.exists() {
+                r.curve = read_json::<RunState>(&state)?.history;
+            }
+            results.push(r);
+            continue;
+        }
+        observer.on_task(fi, cfg.folds.len(), test_name, &label, false);
+        let start = Instant::now();
+        let mut curve = Vec::new();
+        let prediction = match method {
+            Method::Uniform if cfg.target == Target::Speed => {
+                let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
+                mean_speed_prior(&refs, test)?
+            }
+            Method::Uniform => uniform_walkable_prior(test)?,
+            Method::ClassPrior => {
+                let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
+                ClassPrior::fit(&refs, cfg.target)?.predict(test)?
+            }
+            Method::LogLinear => {
+                let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
+                LogLinear::fit(&refs, cfg.target, &cfg.loglinear)?.predict(test)?
+            }
+            Method::Network {
+                kind,
+                preset,
+                mask_ratio,
+                objective,
+                stitching,
+                members,
+                seed_offset,
+            } => {
+                let spec = ModelSpec::new(
+                    *kind,
+                    preset,
+                    test.semantics.channels(),
+                    vec![cfg.target],
+                    cfg.crop_size,
+                    cfg.patch,
+                    *mask_ratio,
+                )?;
+                let size = cfg.crop_size;
+                let (w, h) = (test.meta.width.max(size), test.meta.height.max(size));
+                let windows = sliding_windows(w, h, size, cfg.stride)?;
+                let mut mean: Option<Grid> = None;
+                for k in 0..*members {
+                    let run_dir = fold_dir.join(method.run_label(k));
+                    let seed = (seed_offset + k) as u64;
+                    let tc = network_config(cfg, &spec, *objective, &train, &val, seed);
+                    let trainer = if run_dir.join("config.json").exists() {
+                        Trainer::open(&run_dir, device.clone())?
+                    } else {
+                        Trainer::create(tc, &run_dir, device.clone())?
+                    };
+                    let history = trainer.run(scenes, observer)?.history;
+                    if k == 0 {
+                        curve = history;
+                    }
+                    let predictor = Predictor::load(&run_dir, false, device.clone())?
+                        .with_stitching(stitching.clone());
+                    let (grids, _) = predictor.predict_scene(test, &windows, 32)?;
+                    let g = grids
+                        .into_iter()
+                        .next()
+                        .unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height));
+                    // Members' distributions (or speeds) are averaged:
+                    // the mixture's KL is at most the members' mean KL.
+                    mean = Some(match mean {
+                        None => g,
+                        Some(mut m) => {
+                            for (a, b) in m.data_mut().iter_mut().zip(g.data()) {
+                                *a += b;
+                            }
+                            m
+                        }
+                    });
+                }
+                let mut g = mean.unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height));
+                let n = (*members).max(1) as f32;
+                g.data_mut().iter_mut().for_each(|v| *v /= n);
+                g
+            }
+        };
+        let metrics = if cfg.target.is_distribution() {
+            MetricRow::from(&score(
+                truth,
+                &prediction,
+                test.meta.cell_m,
+                cfg.ground.into(),
+            )?)
+        } else {
+            MetricRow::from(&speed_errors(truth, &prediction)?)
+        };
+        let npy = fold_dir.join(format!("{label}.npy"));
+        write_npy(
+            &npy,
+            &[prediction.height() as u64, prediction.width() as u64],
+            prediction.data(),
+        )?;
+        save_png(
+            &render_heatmap(&prediction, px, None),
+            &figures.join(format!("{test_name}_{label}.png")),
+        )?;
+        save_png(
+            &render_comparison(truth, &prediction, px),
+            &figures.join(format!("{test_name}_{label}_vs_truth.png")),
+        )?;
+        let r = MapResult {
+            test: test_name.clone(),
+            method: label,
+            train: train.clone(),
+            val: val.clone(),
+            metrics,
+            seconds: start.elapsed().as_secs_f64(),
+            curve,
+        };
+        write_json(&res_path, &r)?;
+        observer.on_result(&r);
+        results.push(r);
+    }
+    Ok(results)
 }
 
 /// The training run of ensemble member `k` of a network in one fold (member
