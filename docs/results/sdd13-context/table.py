@@ -2,11 +2,16 @@
 """The headline table of this experiment from its two report.json files.
 
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --seeds
+
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
 leave-one-scene-out, and the maps it wins against the class prior and the
 log-linear model, with the two-sided Wilcoxon signed-rank p-value.
+With --seeds: per map (leave-one-map-out), KL of the network trained from
+seeds 0, 1 and 2, their spread, the 3-seed ensemble with and without
+test-time symmetries and tapered stitching, and the class prior.
 Standard library only.
 """
 import json
@@ -45,8 +50,45 @@ def versus(report, method, other):
     return "%d/%d (p %s)" % (wins, maps, "-" if pv is None else "%.3g" % pv)
 
 
+NET = "semapp2-tiny-poisson-ll"
+SEED_COLUMNS = [
+    (NET, "seed 0"),
+    (NET + "-seed1", "seed 1"),
+    (NET + "-seed2", "seed 2"),
+    (NET + "-tta-taper", "seed 0, TTA + taper"),
+    (NET + "-ens3", "3 seeds"),
+    (NET + "-tta-taper-ens3", "3 seeds, TTA + taper"),
+    ("class-prior", "class prior"),
+    ("log-linear", "log-linear"),
+]
+
+
+def seeds(report):
+    kl = {}
+    for r in report["per_map"]:
+        kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    cols = [(m, name) for m, name in SEED_COLUMNS if any(m in v for v in kl.values())]
+    print("| map | " + " | ".join(name for _, name in cols) + " | seed spread (std) |")
+    print("| --- |" + " --- |" * (len(cols) + 1))
+    mean = lambda xs: sum(xs) / len(xs)
+    for test in sorted(kl):
+        row = kl[test]
+        single = [row[m] for m, _ in SEED_COLUMNS[:3] if m in row]
+        spread = (mean([(x - mean(single)) ** 2 for x in single]) ** 0.5) if single else float("nan")
+        cells = ["%.3f" % row[m] if m in row else "-" for m, _ in cols]
+        print("| %s | %s | %.3f |" % (test.replace("stanford_", ""), " | ".join(cells), spread))
+    means = []
+    for m, _ in cols:
+        xs = [v[m] for v in kl.values() if m in v]
+        means.append("%.3f" % mean(xs) if xs else "-")
+    print("| mean | %s | |" % " | ".join(means))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--seeds" in sys.argv:
+        seeds(load(root / "map"))
+        return
     reports = {"map": load(root / "map"), "scene": load(root / "scene")}
     methods = [s["method"] for s in reports["map"]["summary"]]
     print("| method | protocol | KL(P‖Q) | info gain (nats) | wins vs class prior | wins vs log-linear |")
