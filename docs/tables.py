@@ -24,6 +24,8 @@ NAMES = {
     "class-prior": "class prior",
     "log-linear": "log-linear model (multi-scale class context)",
     "semapp2-tiny-poisson-ll": "semapp2 tiny, Poisson loss, correcting the log-linear model",
+    "semapp2-tiny-poisson-ll-tta-taper-ens3":
+        "the same, 3 seeds averaged, test-time symmetries, tapered windows",
     "semapp2-tiny": "semapp2 tiny, the paper's loss (MSE), 5 epochs",
     "mae-semapp2-tiny-m75": "MAE-semapp2 tiny (75 % masked), the paper's loss, 5 epochs",
     "semapp-cnn31": "CNN-31, the paper's loss (BCE), 2 epochs",
@@ -80,10 +82,9 @@ def results_table():
         "| method | KL, map out | gain | beats class prior | KL, scene out | gain | beats class prior |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    order = methods(lomo)
-    order = [m for m in ["uniform", "class-prior", "log-linear"] if m in order] + [
-        m for m in order if m not in ("uniform", "class-prior", "log-linear")
-    ]
+    # The baselines first, then the networks the README names (the seed
+    # and stitching variants are in the experiment's own README).
+    order = [m for m in NAMES if m in methods(lomo)]
     for m in order:
         rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(lomo, m) + cell(loso, m)) + " |")
     if paper is not None:

@@ -1,6 +1,8 @@
 //! Leave-one-map-out cross-validation: every method on the same folds, the
 //! same validation draws, the same crops and seeds; folds run one after
-//! another and a killed run resumes from the finished (fold, method) pairs.
+//! another, or each in its own process ([`run_fold`], merged by
+//! [`merge_report`]), and a killed run resumes from the finished (fold,
+//! method) pairs.
 //! With [`GroupBy::Scene`] every fold still tests one map, but keeps the
 //! other views of the same place (SDD's coupa0-3, gates0-6, ...) out of
 //! training and validation: leave-one-scene-out.
@@ -8,6 +10,7 @@
 //! Layout of the output directory:
 //! ```text
 //! <out>/crossval.json                 the configuration (checked on resume)
+//! <out>/folds/<test>/.lock            held by the process running the fold
 //! <out>/folds/<test>/<method>.json    metrics of one method on one test map
 //! <out>/folds/<test>/<method>.npy     its whole-map prediction
 //! <out>/folds/<test>/<method>/        its training run (networks only)
@@ -192,6 +195,9 @@ fn write_report(
 
 /// Checks (or records) the configuration in `out` and the test maps.
 fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
+    if cfg.folds.is_empty() || cfg.methods.is_empty() {
+        return Err(CrossvalError::Setup("no fold or no method to run".into()));
+    }
     std::fs::create_dir_all(out).map_err(io(out))?;
     let cfg_path = out.join("crossval.json");
     if cfg_path.exists() {
@@ -219,9 +225,6 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
     check_recipes(cfg, out)?;
     write_json(&cfg_path, cfg)?;
     let find = |n: &str| scenes.iter().find(|s| s.meta.name == n);
-    if cfg.folds.is_empty() || cfg.methods.is_empty() {
-        return Err(CrossvalError::Setup("no fold or no method to run".into()));
-    }
     for t in &cfg.folds {
         let s = find(t)
             .ok_or_else(|| CrossvalError::Setup(format!("test map {t} not in the dataset")))?;
