@@ -20,6 +20,8 @@ use crate::io::IoError;
 pub enum ExportError {
     #[error(transparent)]
     Io(#[from] IoError),
+    #[error(transparent)]
+    Models(#[from] crate::models::ModelsError),
     #[error("{0}")]
     Invalid(String),
 }

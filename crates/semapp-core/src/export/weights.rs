@@ -20,12 +20,6 @@ pub const META_CONFIG: &str = "semapp.config";
 /// Metadata key of the run's fitted prior (`prior.json`), when it has one.
 pub const META_PRIOR: &str = "semapp.prior";
 
-impl From<crate::models::ModelsError> for ExportError {
-    fn from(e: crate::models::ModelsError) -> Self {
-        ExportError::Invalid(e.to_string())
-    }
-}
-
 /// Writes the best (or, with `last`, the latest) weights of the run in
 /// `run_dir` to `out`.
 pub fn export_run(run_dir: &Path, last: bool, out: &Path) -> Result<()> {
