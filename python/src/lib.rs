@@ -262,8 +262,7 @@ fn ground_truth<'py>(
             "width and height must be at least 1 cell, cell_m positive",
         ));
     }
-    let mut order: Vec<u64> = Vec::new();
-    let mut by_id: HashMap<u64, Track> = HashMap::new();
+    let mut rows: HashMap<u64, Track> = HashMap::new();
     for (i, row) in v.rows().into_iter().enumerate() {
         if row.iter().any(|x| !x.is_finite()) || row[0] < 0.0 || row[0].fract() != 0.0 {
             return Err(err(format!(
@@ -272,32 +271,21 @@ fn ground_truth<'py>(
             )));
         }
         let id = row[0] as u64;
-        let t = by_id.entry(id).or_insert_with(|| {
-            order.push(id);
-            Track {
+        rows.entry(id)
+            .or_insert_with(|| Track {
                 id,
                 label: "Pedestrian".into(),
                 samples: Vec::new(),
-            }
-        });
-        t.samples.push(Sample {
-            t: row[1],
-            x: row[2],
-            y: row[3],
-        });
+            })
+            .samples
+            .push(Sample {
+                t: row[1],
+                x: row[2],
+                y: row[3],
+            });
     }
     // As a track CSV is read: tracks by id, samples by time.
-    order.sort_unstable();
-    let tracks = TrackSet {
-        tracks: order
-            .into_iter()
-            .filter_map(|id| by_id.remove(&id))
-            .map(|mut t| {
-                t.samples.sort_by(|a, b| a.t.total_cmp(&b.t));
-                t
-            })
-            .collect(),
-    };
+    let tracks = TrackSet::from_rows(rows);
     let spec = GridSpec {
         width,
         height,
@@ -434,24 +422,14 @@ fn log_linear<'py>(
     grid_out(py, &fitted.predict(&test.inner).map_err(err)?)
 }
 
+/// Two grids of one shape, and their (width, height).
 fn pair(
     p: &PyArrayLike2<'_, f32, AllowTypeChange>,
     q: &PyArrayLike2<'_, f32, AllowTypeChange>,
-) -> PyResult<(Grid, Grid)> {
-    Ok((grid_in(p, "p")?, grid_in(q, "q")?))
-}
-
-fn same_shape(p: &Grid, q: &Grid) -> PyResult<(usize, usize)> {
-    if (p.width(), p.height()) != (q.width(), q.height()) {
-        return Err(err(format!(
-            "p is {}x{} cells, q {}x{}",
-            p.width(),
-            p.height(),
-            q.width(),
-            q.height()
-        )));
-    }
-    Ok((p.width(), p.height()))
+) -> PyResult<(Grid, Grid, usize, usize)> {
+    let (p, q) = (grid_in(p, "p")?, grid_in(q, "q")?);
+    let (w, h) = metrics::same_shape(&p, &q).map_err(err)?;
+    Ok((p, q, w, h))
 }
 
 /// KL(P || Q) in nats (both normalised to sum 1; the paper's epsilon).
@@ -460,8 +438,7 @@ fn kl(
     p: PyArrayLike2<'_, f32, AllowTypeChange>,
     q: PyArrayLike2<'_, f32, AllowTypeChange>,
 ) -> PyResult<f64> {
-    let (p, q) = pair(&p, &q)?;
-    let (w, h) = same_shape(&p, &q)?;
+    let (p, q, w, h) = pair(&p, &q)?;
     metrics::kl_divergence(p.data(), q.data(), w, h, PAPER_EPS).map_err(err)
 }
 
@@ -471,8 +448,7 @@ fn reverse_kl(
     p: PyArrayLike2<'_, f32, AllowTypeChange>,
     q: PyArrayLike2<'_, f32, AllowTypeChange>,
 ) -> PyResult<f64> {
-    let (p, q) = pair(&p, &q)?;
-    let (w, h) = same_shape(&p, &q)?;
+    let (p, q, w, h) = pair(&p, &q)?;
     metrics::reverse_kl(p.data(), q.data(), w, h, PAPER_EPS).map_err(err)
 }
 
@@ -482,8 +458,7 @@ fn paper_emd(
     p: PyArrayLike2<'_, f32, AllowTypeChange>,
     q: PyArrayLike2<'_, f32, AllowTypeChange>,
 ) -> PyResult<f64> {
-    let (p, q) = pair(&p, &q)?;
-    let (w, h) = same_shape(&p, &q)?;
+    let (p, q, w, h) = pair(&p, &q)?;
     metrics::paper_emd(p.data(), q.data(), w, h).map_err(err)
 }
 
@@ -507,8 +482,7 @@ fn spatial_emd(
     cell_m: f64,
     ground: &str,
 ) -> PyResult<f64> {
-    let (p, q) = pair(&p, &q)?;
-    let (w, h) = same_shape(&p, &q)?;
+    let (p, q, w, h) = pair(&p, &q)?;
     let g = self::ground(ground)?;
     Ok(metrics::spatial_emd(p.data(), q.data(), w, h, cell_m, g)
         .map_err(err)?
@@ -526,7 +500,7 @@ fn score<'py>(
     cell_m: f64,
     ground: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let (p, q) = pair(&truth, &prediction)?;
+    let (p, q, _, _) = pair(&truth, &prediction)?;
     let s = metrics::score(&p, &q, cell_m, self::ground(ground)?).map_err(err)?;
     let out = PyDict::new(py);
     out.set_item("kl", s.kl)?;

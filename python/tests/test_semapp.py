@@ -97,7 +97,7 @@ def test_baselines_and_errors(example):
     scene = semapp.read_scene(example / "dataset" / "tiny-courtyard")
     for q in [semapp.class_prior([scene], scene), semapp.log_linear([scene], scene)]:
         assert q.shape == (75, 100) and q.sum() == pytest.approx(1.0, abs=1e-4)
-    with pytest.raises(semapp.SemappError, match="3x2"):
+    with pytest.raises(semapp.SemappError, match="3 x 2 cells"):
         semapp.kl(np.ones((2, 3)), np.ones((3, 3)))
     with pytest.raises(semapp.SemappError, match="scene.toml"):
         semapp.read_scene(example / "nowhere")

@@ -14,14 +14,10 @@ use semapp_core::objective::loss;
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let kind = ModelKind::parse(args.get(1).map_or("semapp2", String::as_str)).expect("model");
-    let preset = args.get(2).cloned().unwrap_or_else(|| {
-        if kind == ModelKind::Semapp {
-            "cnn31"
-        } else {
-            "tiny"
-        }
-        .into()
-    });
+    let preset = args
+        .get(2)
+        .cloned()
+        .unwrap_or_else(|| kind.default_preset().into());
     // As the CLI does; `SEMAPP_MALLOC=default` measures without it.
     eprintln!(
         "keep_freed_memory: {}",

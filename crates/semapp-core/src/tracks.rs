@@ -69,7 +69,7 @@ impl TrackSet {
 
     /// Groups unordered `(id, label, sample)` rows into tracks sorted by id,
     /// each track sorted by time.
-    fn from_rows(rows: HashMap<u64, Track>) -> Self {
+    pub fn from_rows(rows: HashMap<u64, Track>) -> Self {
         let mut tracks: Vec<Track> = rows.into_values().collect();
         tracks.sort_by_key(|t| t.id);
         for t in &mut tracks {

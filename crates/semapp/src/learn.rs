@@ -474,14 +474,10 @@ pub fn train(args: TrainArgs) -> Result<()> {
         );
     }
     let in_channels = scenes[0].semantics.channels();
-    let preset = args.preset.clone().unwrap_or_else(|| {
-        if kind == ModelKind::Semapp {
-            "cnn31"
-        } else {
-            "tiny"
-        }
-        .to_owned()
-    });
+    let preset = args
+        .preset
+        .clone()
+        .unwrap_or_else(|| kind.default_preset().to_owned());
     let spec = ModelSpec::new(
         kind,
         &preset,

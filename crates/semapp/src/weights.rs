@@ -86,14 +86,7 @@ pub fn run(cmd: WeightsCommand) -> Result<()> {
             let foreign = match model {
                 Some(m) => {
                     let kind = ModelKind::parse(&m)?;
-                    let preset = preset.unwrap_or_else(|| {
-                        if kind == ModelKind::Semapp {
-                            "cnn31"
-                        } else {
-                            "tiny"
-                        }
-                        .into()
-                    });
+                    let preset = preset.unwrap_or_else(|| kind.default_preset().into());
                     let channels = ClassSet::resolve(&classes)?.len();
                     let spec = ModelSpec::new(kind, &preset, channels, targets, crop, patch, 0.0)?;
                     Some(ForeignNetwork {

@@ -106,12 +106,7 @@ impl Method {
             other => {
                 let kind = ModelKind::parse(other).map_err(|e| ParseMethodError(e.to_string()))?;
                 let preset = if preset.is_empty() {
-                    if kind == ModelKind::Semapp {
-                        "cnn31"
-                    } else {
-                        "tiny"
-                    }
-                    .to_string()
+                    kind.default_preset().to_string()
                 } else {
                     preset.to_string()
                 };
@@ -137,28 +132,19 @@ impl Method {
     /// every stitching, ensemble and seed variant reuses the finished runs
     /// of the others instead of training again.
     pub fn run_label(&self, k: usize) -> String {
-        let offset = match self {
-            Method::Network { seed_offset, .. } => *seed_offset,
-            _ => 0,
-        };
-        let base = match self {
+        let (base, offset) = match self {
             Method::Network {
                 kind,
                 preset,
                 mask_ratio,
                 objective,
+                seed_offset,
                 ..
-            } => Method::Network {
-                kind: *kind,
-                preset: preset.clone(),
-                mask_ratio: *mask_ratio,
-                objective: *objective,
-                stitching: Stitching::default(),
-                members: 1,
-                seed_offset: 0,
-            }
-            .label(),
-            other => other.label(),
+            } => (
+                network_label(*kind, preset, *mask_ratio, *objective),
+                *seed_offset,
+            ),
+            other => (other.label(), 0),
         };
         match offset + k {
             0 => base,
@@ -181,25 +167,7 @@ impl Method {
                 members,
                 seed_offset,
             } => {
-                let base = match kind {
-                    ModelKind::MaeSemapp2 => {
-                        format!(
-                            "{kind}-{preset}-m{:02}",
-                            (mask_ratio * 100.0).round() as u32
-                        )
-                    }
-                    _ => format!("{kind}-{preset}"),
-                };
-                let mut label = match objective {
-                    Objective::Paper => base,
-                    Objective::Poisson { prior: None } => format!("{base}-poisson"),
-                    Objective::Poisson {
-                        prior: Some(PriorKind::ClassPrior),
-                    } => format!("{base}-poisson-cp"),
-                    Objective::Poisson {
-                        prior: Some(PriorKind::LogLinear),
-                    } => format!("{base}-poisson-ll"),
-                };
+                let mut label = network_label(*kind, preset, *mask_ratio, *objective);
                 if !stitching.symmetries.is_empty() {
                     label.push_str("-tta");
                 }
@@ -215,6 +183,30 @@ impl Method {
                 label
             }
         }
+    }
+}
+
+/// A network's name from what it is trained as (kind, preset, masking,
+/// objective), without how it predicts or how many seeds are averaged.
+fn network_label(kind: ModelKind, preset: &str, mask_ratio: f64, objective: Objective) -> String {
+    let base = match kind {
+        ModelKind::MaeSemapp2 => {
+            format!(
+                "{kind}-{preset}-m{:02}",
+                (mask_ratio * 100.0).round() as u32
+            )
+        }
+        _ => format!("{kind}-{preset}"),
+    };
+    match objective {
+        Objective::Paper => base,
+        Objective::Poisson { prior: None } => format!("{base}-poisson"),
+        Objective::Poisson {
+            prior: Some(PriorKind::ClassPrior),
+        } => format!("{base}-poisson-cp"),
+        Objective::Poisson {
+            prior: Some(PriorKind::LogLinear),
+        } => format!("{base}-poisson-ll"),
     }
 }
 

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use super::{ExportError, Result};
 use crate::crops::{CropSampler, Symmetry};
-use crate::io::{read_json, read_to_string, write_json, IoError};
+use crate::io::{read_json, read_to_string, write_json};
 use crate::models::safetensors::read_metadata;
 use crate::models::{Device, ModelSpec, Network};
 use crate::objective::{Objective, TargetScale};
@@ -125,12 +125,7 @@ pub fn import_run(
     net.save(&staging.path().join("best.bpk"))?;
     if out_dir.exists() {
         // An empty directory (no run in it, checked above) is replaced.
-        std::fs::remove_dir(out_dir).map_err(|e| {
-            ExportError::Io(IoError::Io {
-                path: out_dir.to_owned(),
-                source: e,
-            })
-        })?;
+        std::fs::remove_dir(out_dir).map_err(crate::io::at(out_dir))?;
     }
     let staged = staging.keep();
     crate::io::rename(&staged, out_dir)?;

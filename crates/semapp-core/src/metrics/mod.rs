@@ -32,7 +32,7 @@ mod tests;
 pub use error::{GridRole, MetricsError};
 pub use kl::{kl_divergence, reverse_kl, PAPER_EPS};
 pub use paper_emd::paper_emd;
-pub use scores::{score, Scores};
+pub use scores::{same_shape, score, Scores};
 pub use spatial::{
     spatial_emd, EmdMethod, GroundDistance, SpatialEmd, EXACT_EUCLIDEAN_MAX_ARCS,
     GRID16_MAX_OVERESTIMATE,

@@ -40,7 +40,7 @@ pub fn score(
 }
 
 /// The common `(width, height)` of ground truth and prediction.
-pub(crate) fn same_shape(truth: &Grid, prediction: &Grid) -> Result<(usize, usize), MetricsError> {
+pub fn same_shape(truth: &Grid, prediction: &Grid) -> Result<(usize, usize), MetricsError> {
     let (w, h) = (truth.width(), truth.height());
     if (prediction.width(), prediction.height()) != (w, h) {
         return Err(MetricsError::ShapeMismatch {

@@ -87,6 +87,15 @@ pub enum ModelKind {
 }
 
 impl ModelKind {
+    /// The preset a model gets when none is named: the CPU-sized ViT, the
+    /// paper's CNN.
+    pub fn default_preset(self) -> &'static str {
+        match self {
+            ModelKind::Semapp2 | ModelKind::MaeSemapp2 => "tiny",
+            ModelKind::Semapp => "cnn31",
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             ModelKind::Semapp2 => "semapp2",
