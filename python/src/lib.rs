@@ -490,7 +490,8 @@ fn spatial_emd(
 }
 
 /// Every metric of `semapp score`: a dict with kl, reverse_kl, paper_emd,
-/// spatial_emd_m, spatial_emd_method, spatial_emd_exact.
+/// spatial_emd_m, spatial_emd_method, spatial_emd_exact, spatial_emd_bound_m
+/// (the exact EMD is within that many metres: 0 unless the map was coarsened).
 #[pyfunction]
 #[pyo3(signature = (truth, prediction, cell_m, ground = "manhattan"))]
 fn score<'py>(
@@ -509,6 +510,7 @@ fn score<'py>(
     out.set_item("spatial_emd_m", s.spatial_emd.metres)?;
     out.set_item("spatial_emd_method", s.spatial_emd.method.to_string())?;
     out.set_item("spatial_emd_exact", s.spatial_emd.method.is_exact())?;
+    out.set_item("spatial_emd_bound_m", s.spatial_emd.bound_m)?;
     Ok(out)
 }
 

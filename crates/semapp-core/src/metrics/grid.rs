@@ -27,29 +27,38 @@ pub(super) fn to_f64_checked<T: Copy + Into<f64>>(
     width: usize,
     grid: GridRole,
 ) -> Result<Vec<f64>, MetricsError> {
-    let mut out = Vec::with_capacity(data.len());
-    for (i, &x) in data.iter().enumerate() {
-        let value: f64 = x.into();
-        let (row, col) = (i / width.max(1), i % width.max(1));
-        if !value.is_finite() {
-            return Err(MetricsError::NonFiniteValue {
-                grid,
-                row,
-                col,
-                value,
-            });
-        }
-        if value < 0.0 {
-            return Err(MetricsError::NegativeValue {
-                grid,
-                row,
-                col,
-                value,
-            });
-        }
-        out.push(value);
+    data.iter()
+        .enumerate()
+        .map(|(i, &x)| checked_cell(x.into(), i, width, grid))
+        .collect()
+}
+
+/// Cell `i` of a grid `width` cells wide, rejected (with its row and
+/// column) if negative or not finite.
+pub(super) fn checked_cell(
+    value: f64,
+    i: usize,
+    width: usize,
+    grid: GridRole,
+) -> Result<f64, MetricsError> {
+    let (row, col) = (i / width.max(1), i % width.max(1));
+    if !value.is_finite() {
+        return Err(MetricsError::NonFiniteValue {
+            grid,
+            row,
+            col,
+            value,
+        });
     }
-    Ok(out)
+    if value < 0.0 {
+        return Err(MetricsError::NegativeValue {
+            grid,
+            row,
+            col,
+            value,
+        });
+    }
+    Ok(value)
 }
 
 /// Compensated (Neumaier) sum: the grids can have 10^5 cells of very

@@ -13,7 +13,9 @@
 //!   8-bit value histograms. It ignores where the mass is.
 //! * [`spatial_emd`]: the Earth mover's distance in metres, with an exact
 //!   network-simplex solver for Manhattan (and small Euclidean) problems and
-//!   a labelled, bounded approximation for large Euclidean ones.
+//!   a labelled, bounded approximation for large Euclidean ones; maps of
+//!   more than [`EXACT_MAX_CELLS`] cells are coarsened first, the value
+//!   reported with a bound on its error.
 
 mod error;
 mod grid;
@@ -34,7 +36,7 @@ pub use kl::{kl_divergence, reverse_kl, PAPER_EPS};
 pub use paper_emd::paper_emd;
 pub use scores::{same_shape, score, Scores};
 pub use spatial::{
-    spatial_emd, EmdMethod, GroundDistance, SpatialEmd, EXACT_EUCLIDEAN_MAX_ARCS,
-    GRID16_MAX_OVERESTIMATE,
+    spatial_emd, spatial_emd_coarsened, EmdMethod, GroundDistance, SpatialEmd,
+    EXACT_EUCLIDEAN_MAX_ARCS, EXACT_MAX_CELLS, GRID16_MAX_OVERESTIMATE,
 };
 pub use speed::{speed_errors, SpeedErrors};

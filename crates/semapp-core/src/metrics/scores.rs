@@ -62,6 +62,7 @@ impl Scores {
             "spatial_emd_m": self.spatial_emd.metres,
             "spatial_emd_method": self.spatial_emd.method.to_string(),
             "spatial_emd_exact": self.spatial_emd.method.is_exact(),
+            "spatial_emd_bound_m": self.spatial_emd.bound_m,
         })
     }
 }

@@ -2,8 +2,9 @@
 
 use std::fmt;
 
+use super::error::GridRole;
 use super::error::MetricsError;
-use super::grid::{accurate_sum, normalised_pair, quantise};
+use super::grid::{accurate_sum, check_sizes, checked_cell, normalised_pair, quantise};
 use super::simplex::{FlowProblem, FlowSolution, SimplexError};
 
 /// Largest number of (source cell, sink cell) pairs for which the Euclidean
@@ -29,6 +30,14 @@ pub const GRID16_MAX_OVERESTIMATE: f64 = 1.027_486_296_746_015_7;
 /// leaves room in `i64` for flows and in `i128` for total costs, and makes the
 /// quantisation error negligible (see [`spatial_emd`]).
 pub(super) const MASS_UNITS: i64 = 1 << 50;
+
+/// Largest grid (in cells) whose EMD [`spatial_emd`] solves as it is. A
+/// larger grid is first coarsened into square blocks of cells, few enough
+/// blocks to fit this limit, and the EMD between the coarsened maps is
+/// returned with a bound on its distance from the exact value
+/// ([`spatial_emd_coarsened`]): the network simplex on the full grid of a
+/// city-sized map would take hours.
+pub const EXACT_MAX_CELLS: usize = 1 << 16;
 
 /// Integer costs per cell of Euclidean length (1e-6 cell resolution).
 pub(super) const EUCLIDEAN_COST_SCALE: f64 = 1e6;
@@ -80,35 +89,58 @@ pub enum EmdMethod {
     /// graph. Never below the exact value and at most
     /// [`GRID16_MAX_OVERESTIMATE`] times it (≤ 2.75 % too high).
     GridGraph16Euclidean,
+    /// Approximate Manhattan EMD: the exact EMD between the two maps
+    /// coarsened into `block` × `block`-cell blocks, each block's mass at
+    /// its centre. Within [`SpatialEmd::bound_m`] of the exact value.
+    CoarseManhattan { block: u32 },
+    /// Approximate Euclidean EMD between the coarsened maps (the coarse
+    /// problem solved exactly, or on the 16-neighbour graph when `grid16`).
+    /// Within [`SpatialEmd::bound_m`] of the exact value.
+    CoarseEuclidean { block: u32, grid16: bool },
 }
 
 impl EmdMethod {
     /// Whether the value is the exact EMD for its ground distance.
     pub fn is_exact(self) -> bool {
-        !matches!(self, EmdMethod::GridGraph16Euclidean)
+        matches!(self, EmdMethod::ExactManhattan | EmdMethod::ExactEuclidean)
     }
 
     /// The ground distance the value refers to.
     pub fn ground_distance(self) -> GroundDistance {
         match self {
-            EmdMethod::ExactManhattan => GroundDistance::Manhattan,
-            EmdMethod::ExactEuclidean | EmdMethod::GridGraph16Euclidean => {
-                GroundDistance::Euclidean
+            EmdMethod::ExactManhattan | EmdMethod::CoarseManhattan { .. } => {
+                GroundDistance::Manhattan
             }
+            EmdMethod::ExactEuclidean
+            | EmdMethod::GridGraph16Euclidean
+            | EmdMethod::CoarseEuclidean { .. } => GroundDistance::Euclidean,
         }
     }
 }
 
 impl fmt::Display for EmdMethod {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            EmdMethod::ExactManhattan => "exact, Manhattan ground distance",
-            EmdMethod::ExactEuclidean => "exact, Euclidean ground distance",
-            EmdMethod::GridGraph16Euclidean => {
+        match self {
+            EmdMethod::ExactManhattan => f.write_str("exact, Manhattan ground distance"),
+            EmdMethod::ExactEuclidean => f.write_str("exact, Euclidean ground distance"),
+            EmdMethod::GridGraph16Euclidean => f.write_str(
                 "APPROXIMATE, Euclidean ground distance via the 16-neighbour grid graph \
-                 (over-estimates by at most 2.75%)"
-            }
-        })
+                 (over-estimates by at most 2.75%)",
+            ),
+            EmdMethod::CoarseManhattan { block } => write!(
+                f,
+                "APPROXIMATE, Manhattan ground distance between {block}x{block}-cell blocks"
+            ),
+            EmdMethod::CoarseEuclidean { block, grid16 } => write!(
+                f,
+                "APPROXIMATE, Euclidean ground distance between {block}x{block}-cell blocks{}",
+                if *grid16 {
+                    " via the 16-neighbour grid graph"
+                } else {
+                    ""
+                }
+            ),
+        }
     }
 }
 
@@ -119,16 +151,31 @@ pub struct SpatialEmd {
     pub metres: f64,
     /// Exact or approximate, and for which ground distance.
     pub method: EmdMethod,
+    /// The exact EMD lies within `metres ± bound_m` (0 when exact, up to
+    /// the quantisation of the masses; see [`spatial_emd`]).
+    pub bound_m: f64,
+}
+
+impl SpatialEmd {
+    fn exact(metres: f64, method: EmdMethod) -> Self {
+        Self {
+            metres,
+            method,
+            bound_m: 0.0,
+        }
+    }
 }
 
 impl fmt::Display for SpatialEmd {
-    /// `"0.4640 m (exact, Euclidean ground distance)"`; honours a precision
-    /// such as `{:.3}`.
+    /// `"0.4640 m (exact, Euclidean ground distance)"`, with `± bound` for an
+    /// approximation; honours a precision such as `{:.3}`.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match f.precision() {
-            Some(prec) => write!(f, "{:.*} m ({})", prec, self.metres, self.method),
-            None => write!(f, "{} m ({})", self.metres, self.method),
+        let prec = f.precision().unwrap_or(4);
+        write!(f, "{:.*} m", prec, self.metres)?;
+        if self.bound_m > 0.0 {
+            write!(f, " ± {:.*} m", prec, self.bound_m)?;
         }
+        write!(f, " ({})", self.method)
     }
 }
 
@@ -153,6 +200,10 @@ impl fmt::Display for SpatialEmd {
 ///   of the optimum); otherwise the 16-neighbour grid graph gives a value
 ///   between the exact EMD and [`GRID16_MAX_OVERESTIMATE`] times it. The
 ///   returned [`EmdMethod`] says which.
+///
+/// A grid of more than [`EXACT_MAX_CELLS`] cells is coarsened first
+/// ([`spatial_emd_coarsened`] with the smallest block that fits), and the
+/// value comes with its bound.
 ///
 /// Masses are quantised to integers summing to 2^50 so that the network
 /// simplex works in exact integer arithmetic; this changes the EMD by at most
@@ -180,13 +231,28 @@ where
     P: Copy + Into<f64>,
     Q: Copy + Into<f64>,
 {
-    if !(cell_m.is_finite() && cell_m > 0.0) {
-        return Err(MetricsError::InvalidParameter {
-            name: "cell_m",
-            value: cell_m,
-            expected: "positive and finite",
-        });
+    check_cell_m(cell_m)?;
+    let cells = check_sizes(p.len(), q.len(), width, height)?;
+    if cells > EXACT_MAX_CELLS {
+        let block = block_to_fit(width, height, EXACT_MAX_CELLS);
+        return spatial_emd_coarsened(p, q, width, height, cell_m, ground, block);
     }
+    full_grid_emd(p, q, width, height, cell_m, ground)
+}
+
+/// [`spatial_emd`] on the grid as it is, however large.
+fn full_grid_emd<P, Q>(
+    p: &[P],
+    q: &[Q],
+    width: usize,
+    height: usize,
+    cell_m: f64,
+    ground: GroundDistance,
+) -> Result<SpatialEmd, MetricsError>
+where
+    P: Copy + Into<f64>,
+    Q: Copy + Into<f64>,
+{
     let supply = net_supply(p, q, width, height)?;
     let (cells, method) = match ground {
         GroundDistance::Manhattan => (
@@ -210,10 +276,137 @@ where
             }
         }
     };
-    Ok(SpatialEmd {
-        metres: cells * cell_m,
-        method,
+    let metres = cells * cell_m;
+    Ok(match method {
+        EmdMethod::GridGraph16Euclidean => SpatialEmd {
+            metres,
+            method,
+            // The exact value lies in [metres / ratio, metres].
+            bound_m: metres * (1.0 - 1.0 / GRID16_MAX_OVERESTIMATE),
+        },
+        _ => SpatialEmd::exact(metres, method),
     })
+}
+
+fn check_cell_m(cell_m: f64) -> Result<(), MetricsError> {
+    if !(cell_m.is_finite() && cell_m > 0.0) {
+        return Err(MetricsError::InvalidParameter {
+            name: "cell_m",
+            value: cell_m,
+            expected: "positive and finite",
+        });
+    }
+    Ok(())
+}
+
+/// The smallest block side `k` for which `ceil(w / k) * ceil(h / k) <= max_cells`.
+pub(super) fn block_to_fit(width: usize, height: usize, max_cells: usize) -> usize {
+    let mut k = 1;
+    while width.div_ceil(k) * height.div_ceil(k) > max_cells.max(1) {
+        k += 1;
+    }
+    k
+}
+
+/// The EMD between P and Q coarsened into `block` × `block`-cell blocks
+/// (the map padded with empty cells to whole blocks), each block's mass at
+/// its centre, and a bound on its distance from the exact EMD.
+///
+/// The bound: with `s = P - Q` and `s_k` its coarsening, the EMD is a norm
+/// of the signed measure, so `|EMD(s) - EMD(s_k)| <= EMD(s - s_k)`, and
+/// `s - s_k` moves each cell's net mass `|s_i|` to its block's centre, so
+/// `EMD(s - s_k) <= Σ_i |s_i| d(i, centre(i))` (at most `block - 1` cells for
+/// Manhattan). Mass that P and Q share costs nothing, so the bound is tight
+/// where the prediction is close to the truth. An inexact coarse solve (the
+/// 16-neighbour graph) adds its own bound.
+///
+/// Validates like [`spatial_emd`]; memory is two `f64` per block, and the
+/// full grid is read twice. A block of 1 solves the full grid exactly,
+/// whatever its size.
+pub fn spatial_emd_coarsened<P, Q>(
+    p: &[P],
+    q: &[Q],
+    width: usize,
+    height: usize,
+    cell_m: f64,
+    ground: GroundDistance,
+    block: usize,
+) -> Result<SpatialEmd, MetricsError>
+where
+    P: Copy + Into<f64>,
+    Q: Copy + Into<f64>,
+{
+    check_cell_m(cell_m)?;
+    if block == 0 {
+        return Err(MetricsError::InvalidParameter {
+            name: "block",
+            value: 0.0,
+            expected: "at least 1",
+        });
+    }
+    check_sizes(p.len(), q.len(), width, height)?;
+    if block == 1 {
+        return full_grid_emd(p, q, width, height, cell_m, ground);
+    }
+    let p_scale = checked_scale(p, width, GridRole::GroundTruth)?;
+    let q_scale = checked_scale(q, width, GridRole::Prediction)?;
+    let (cw, ch) = (width.div_ceil(block), height.div_ceil(block));
+    let mut cp = vec![0f64; cw * ch];
+    let mut cq = vec![0f64; cw * ch];
+    let half = (block as f64 - 1.0) / 2.0;
+    let mut bound_cells = 0f64;
+    for r in 0..height {
+        let dy = (r % block) as f64 - half;
+        let row = (r / block) * cw;
+        for c in 0..width {
+            let i = r * width + c;
+            let a = p[i].into() / p_scale.0 / p_scale.1;
+            let b = q[i].into() / q_scale.0 / q_scale.1;
+            let j = row + c / block;
+            cp[j] += a;
+            cq[j] += b;
+            let dx = (c % block) as f64 - half;
+            let d = match ground {
+                GroundDistance::Manhattan => dx.abs() + dy.abs(),
+                GroundDistance::Euclidean => dx.hypot(dy),
+            };
+            bound_cells += (a - b).abs() * d;
+        }
+    }
+    let coarse = spatial_emd(&cp, &cq, cw, ch, cell_m * block as f64, ground)?;
+    let method = match (ground, coarse.method) {
+        (GroundDistance::Manhattan, _) => EmdMethod::CoarseManhattan {
+            block: block as u32,
+        },
+        (GroundDistance::Euclidean, m) => EmdMethod::CoarseEuclidean {
+            block: block as u32,
+            grid16: m == EmdMethod::GridGraph16Euclidean,
+        },
+    };
+    Ok(SpatialEmd {
+        metres: coarse.metres,
+        method,
+        // A little slack for the rounding of the sum itself.
+        bound_m: coarse.bound_m + bound_cells * cell_m * (1.0 + 1e-12),
+    })
+}
+
+/// Validates a grid (finite, non-negative, not all zero) cell by cell and
+/// returns `(max, sum / max)`: dividing by both normalises it, and values
+/// near `f64::MAX` cannot overflow the sum.
+fn checked_scale<T: Copy + Into<f64>>(
+    data: &[T],
+    width: usize,
+    grid: GridRole,
+) -> Result<(f64, f64), MetricsError> {
+    let mut max = 0f64;
+    for (i, &x) in data.iter().enumerate() {
+        max = max.max(checked_cell(x.into(), i, width, grid)?);
+    }
+    if max <= 0.0 {
+        return Err(MetricsError::EmptyDistribution { grid });
+    }
+    Ok((max, accurate_sum(data.iter().map(|&x| x.into() / max))))
 }
 
 /// Quantised net supply per cell: P's units minus Q's units.

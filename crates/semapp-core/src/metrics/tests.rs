@@ -278,6 +278,7 @@ fn emd_method_labels() {
     let approx = SpatialEmd {
         metres: 1.0,
         method: EmdMethod::GridGraph16Euclidean,
+        bound_m: 0.03,
     };
     assert!(approx.to_string().contains("APPROXIMATE"));
     assert!(!approx.method.is_exact());
@@ -652,4 +653,94 @@ fn errors_name_the_problem() {
             Err(MetricsError::InvalidParameter { name: "eps", .. })
         ));
     }
+}
+
+// ------------------------------------------------------------------ coarsening
+
+#[test]
+fn coarsened_emd_of_two_impulses_by_hand() {
+    // P at cell 0, Q at cell 3 of a 4 x 1 strip, blocks of 2 x 2 (the strip
+    // padded with an empty row): the coarse masses sit at the block centres
+    // (0.5, 0.5) and (2.5, 0.5), 2 cells apart; each impulse is 1 cell (L1)
+    // from its centre, so the bound is 2 cells, and the exact EMD (3 cells)
+    // is inside it.
+    let p = [1.0, 0.0, 0.0, 0.0];
+    let q = [0.0, 0.0, 0.0, 1.0];
+    let c = spatial_emd_coarsened(&p, &q, 4, 1, 0.5, MANHATTAN, 2).unwrap();
+    assert_close(c.metres, 1.0, 1e-12, "coarse EMD");
+    assert_close(c.bound_m, 1.0, 1e-9, "bound");
+    assert_eq!(c.method, EmdMethod::CoarseManhattan { block: 2 });
+    assert!(!c.method.is_exact());
+    assert_eq!(c.method.ground_distance(), MANHATTAN);
+    let exact = emd(&p, &q, 4, 1, 0.5, MANHATTAN);
+    assert!((exact - c.metres).abs() <= c.bound_m);
+    assert_eq!(
+        format!("{c:.2}"),
+        "1.00 m ± 1.00 m (APPROXIMATE, Manhattan ground distance between 2x2-cell blocks)"
+    );
+    // Blocks of one cell are the exact problem.
+    let one = spatial_emd_coarsened(&p, &q, 4, 1, 0.5, MANHATTAN, 1).unwrap();
+    assert_eq!(one, spatial_emd(&p, &q, 4, 1, 0.5, MANHATTAN).unwrap());
+    assert_eq!(one.bound_m, 0.0);
+}
+
+#[test]
+fn coarsened_emd_is_within_its_bound_of_the_exact_value() {
+    let mut rng = Rng(7);
+    let (w, h) = (23, 17);
+    for trial in 0..6 {
+        let p = random_grid(&mut rng, w * h, 0.3);
+        let q = random_grid(&mut rng, w * h, 0.5);
+        for ground in [MANHATTAN, EUCLIDEAN] {
+            let exact = spatial_emd(&p, &q, w, h, 0.4, ground).unwrap();
+            assert!(exact.method.is_exact());
+            for block in [2, 3, 4, 6, 23] {
+                let c = spatial_emd_coarsened(&p, &q, w, h, 0.4, ground, block).unwrap();
+                assert!(
+                    (c.metres - exact.metres).abs() <= c.bound_m + 1e-9,
+                    "trial {trial} {ground:?} block {block}: {} vs exact {}",
+                    c,
+                    exact.metres
+                );
+                // Never looser than the worst case: every cell's mass moved
+                // by the block's half-diagonal, for P and Q.
+                let worst = 2.0 * (block as f64 - 1.0) * 0.4;
+                assert!(c.bound_m <= worst + 1e-9, "{} > {worst}", c.bound_m);
+            }
+        }
+        // Identical maps: coarsening changes nothing, the bound is zero.
+        let same = spatial_emd_coarsened(&p, &p, w, h, 0.4, MANHATTAN, 4).unwrap();
+        assert_close(same.metres, 0.0, 1e-12, "identical maps");
+        assert_close(same.bound_m, 0.0, 1e-12, "identical maps' bound");
+    }
+}
+
+#[test]
+fn grids_over_the_exact_limit_are_coarsened() {
+    assert_eq!(spatial::block_to_fit(100, 100, 10_000), 1);
+    assert_eq!(spatial::block_to_fit(101, 100, 10_000), 2);
+    assert_eq!(spatial::block_to_fit(5000, 5000, EXACT_MAX_CELLS), 20);
+    // A map just over the limit: two impulses 200 columns and 10 rows
+    // apart, in cells at even positions so that blocks of 2 are exact.
+    let side = 257;
+    assert!(side * side > EXACT_MAX_CELLS);
+    let mut p = vec![0f32; side * side];
+    let mut q = vec![0f32; side * side];
+    p[20 * side + 20] = 1.0;
+    q[30 * side + 220] = 1.0;
+    let e = spatial_emd(&p, &q, side, side, 0.4, MANHATTAN).unwrap();
+    assert_eq!(e.method, EmdMethod::CoarseManhattan { block: 2 });
+    assert_close(
+        e.bound_m,
+        0.8,
+        1e-9,
+        "two impulses, a cell each from its centre",
+    );
+    assert_close(e.metres, 210.0 * 0.4, 1e-9, "blocks 105 apart");
+    // Invalid cells are still found (and named) on the coarsening path.
+    p[7] = f32::NAN;
+    assert!(matches!(
+        spatial_emd(&p, &q, side, side, 0.4, MANHATTAN),
+        Err(MetricsError::NonFiniteValue { row: 0, col: 7, .. })
+    ));
 }
