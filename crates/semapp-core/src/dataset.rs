@@ -86,6 +86,18 @@ pub struct SceneMeta {
     pub provenance: Provenance,
 }
 
+impl SceneMeta {
+    /// Reads a scene directory's `scene.toml` alone.
+    pub fn read(dir: &Path) -> Result<Self> {
+        let meta_path = dir.join("scene.toml");
+        let text = crate::io::read_to_string(&meta_path)?;
+        toml::from_str(&text).map_err(|e| DatasetError::Meta {
+            path: meta_path,
+            message: e.to_string(),
+        })
+    }
+}
+
 /// One scene in memory.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
@@ -248,12 +260,7 @@ impl Scene {
 
     /// Reads a scene directory.
     pub fn read(dir: &Path) -> Result<Self> {
-        let meta_path = dir.join("scene.toml");
-        let text = crate::io::read_to_string(&meta_path)?;
-        let meta: SceneMeta = toml::from_str(&text).map_err(|e| DatasetError::Meta {
-            path: meta_path.clone(),
-            message: e.to_string(),
-        })?;
+        let meta = SceneMeta::read(dir)?;
         let sem_path = dir.join("semantics.npy");
         let (shape, data) = read_npy(&sem_path)?;
         let [c, h, w] = shape[..] else {
@@ -327,6 +334,114 @@ pub fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> Result<()> {
         w.finish()
     })?;
     Ok(())
+}
+
+/// A scene's semantics read a band of rows at a time, so that a map larger
+/// than memory can be predicted in tiles.
+pub trait SemanticRows {
+    /// `(channels, width, height)` of the whole map.
+    fn shape(&self) -> (usize, usize, usize);
+    /// Rows `r0..r1` (`r1 <= height`) of every channel, `[C, r1 - r0, W]`.
+    fn rows(&mut self, r0: usize, r1: usize) -> Result<Layers>;
+}
+
+impl SemanticRows for &Layers {
+    fn shape(&self) -> (usize, usize, usize) {
+        (self.channels(), self.width(), self.height())
+    }
+
+    fn rows(&mut self, r0: usize, r1: usize) -> Result<Layers> {
+        Ok(self.window(0, r0, self.width(), r1 - r0))
+    }
+}
+
+/// The rows of a `semantics.npy` on disk (little-endian f32, C order,
+/// `[C, H, W]`), read on demand: memory is one band, not the map.
+pub struct NpyRows {
+    path: PathBuf,
+    file: File,
+    data_offset: u64,
+    shape: (usize, usize, usize),
+}
+
+impl NpyRows {
+    pub fn open(path: &Path) -> Result<Self> {
+        let bad = |message: String| DatasetError::Array {
+            path: path.to_owned(),
+            message,
+        };
+        let mut file = File::open(path).map_err(io(path))?;
+        let header =
+            npyz::NpyHeader::from_reader(&mut BufReader::new(&mut file)).map_err(io(path))?;
+        if header.order() != npyz::Order::C {
+            return Err(bad("Fortran-order arrays are not supported".into()));
+        }
+        let descr = header.dtype().descr();
+        if descr.trim_matches('\'') != "<f4" {
+            return Err(bad(format!(
+                "reading in bands needs little-endian float32, not {descr}"
+            )));
+        }
+        let [c, h, w] = header.shape()[..] else {
+            return Err(bad(format!(
+                "expected shape [C, H, W], got {:?}",
+                header.shape()
+            )));
+        };
+        let (c, h, w) = (c as usize, h as usize, w as usize);
+        // The header's length is in the preamble: 6 magic bytes, the
+        // version, then a u16 (version 1) or u32 (later) length.
+        let mut pre = [0u8; 12];
+        std::io::Seek::seek(&mut file, std::io::SeekFrom::Start(0)).map_err(io(path))?;
+        std::io::Read::read_exact(&mut file, &mut pre).map_err(io(path))?;
+        let data_offset = match pre[6] {
+            1 => 10 + u64::from(u16::from_le_bytes([pre[8], pre[9]])),
+            _ => 12 + u64::from(u32::from_le_bytes([pre[8], pre[9], pre[10], pre[11]])),
+        };
+        let len = file.metadata().map_err(io(path))?.len();
+        if len != data_offset + 4 * (c * h * w) as u64 {
+            return Err(bad(format!(
+                "{len} bytes do not hold a {c} x {h} x {w} float32 array"
+            )));
+        }
+        Ok(Self {
+            path: path.to_owned(),
+            file,
+            data_offset,
+            shape: (c, w, h),
+        })
+    }
+}
+
+impl SemanticRows for NpyRows {
+    fn shape(&self) -> (usize, usize, usize) {
+        self.shape
+    }
+
+    fn rows(&mut self, r0: usize, r1: usize) -> Result<Layers> {
+        use std::io::{Read, Seek, SeekFrom};
+        let (c, w, h) = self.shape;
+        let (r0, r1) = (r0.min(h), r1.min(h).max(r0.min(h)));
+        let n = (r1 - r0) * w;
+        let mut bytes = vec![0u8; 4 * n];
+        let mut data = Vec::with_capacity(c * n);
+        for ch in 0..c {
+            let at = self.data_offset + 4 * ((ch * h + r0) * w) as u64;
+            self.file
+                .seek(SeekFrom::Start(at))
+                .and_then(|_| self.file.read_exact(&mut bytes))
+                .map_err(io(&self.path))?;
+            data.extend(
+                bytes
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+            );
+        }
+        Layers::from_vec(c, w, r1 - r0, data).ok_or_else(|| DatasetError::Array {
+            path: self.path.clone(),
+            message: "band does not match its shape".into(),
+        })
+    }
 }
 
 /// Reads a little- or big-endian f32 (or f64) C-order `.npy` file.
@@ -477,7 +592,7 @@ pub fn write_scene(dataset: &Path, scene: &Scene, overwrite: bool) -> Result<()>
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     pub(crate) fn tiny_scene(name: &str) -> Scene {

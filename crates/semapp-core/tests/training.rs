@@ -400,3 +400,118 @@ fn runs_round_trip_through_safetensors_exactly() {
     let (b, _) = imported.predict_map(&test.semantics, &windows, 8).unwrap();
     assert_eq!(a[0].data(), b[0].data());
 }
+
+/// A map predicted in strips of rows, streamed to disk, equals the
+/// whole-map prediction in memory: with a prior (whose normalisers come
+/// from passes over the map) and test-time views, and with the paper's
+/// objective; on maps smaller than a crop, not a multiple of the stride,
+/// and read from a `.npy` on disk.
+#[test]
+fn tiled_prediction_equals_whole_map_prediction() {
+    use semapp_core::dataset::{read_npy, write_npy, NpyRows};
+    use semapp_core::predict::TiledOptions;
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let train = [stripes("a", 0), stripes("b", 3)];
+    let refs: Vec<&Scene> = train.iter().collect();
+    let ll = LogLinearConfig {
+        radii_m: vec![1.0, 3.0],
+        ..LogLinearConfig::default()
+    };
+    let fitted = NetworkPrior::fit(PriorKind::LogLinear, &refs, Target::Occupancy, &ll).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let poisson = {
+        let cfg = poisson_config(ModelKind::Semapp2, "tiny", Some(PriorKind::LogLinear));
+        let mut p = Predictor::new(
+            cfg.model.clone(),
+            cfg.model.init(&device).unwrap(),
+            16,
+            device.clone(),
+        )
+        .with_stitching(Stitching {
+            symmetries: Symmetry::ALL.to_vec(),
+            taper: true,
+        });
+        p.objective = cfg.objective;
+        p.target_scale = TargetScale::Mean;
+        p.priors = vec![fitted];
+        p
+    };
+    let cfg = config(ModelKind::Semapp, "cnn31");
+    let paper = Predictor::new(
+        cfg.model.clone(),
+        cfg.model.init(&device).unwrap(),
+        16,
+        device.clone(),
+    );
+    let base = stripes("t", 1);
+    for (w, h) in [(30, 27), (12, 20)] {
+        let mut scene = base.clone();
+        scene.semantics = base.semantics.window(0, 0, w, h);
+        scene.meta.width = w;
+        scene.meta.height = h;
+        scene.occupancy = None;
+        scene.speed = None;
+        scene.reference = None;
+        let sem_path = tmp.path().join(format!("sem-{w}x{h}.npy"));
+        write_npy(&sem_path, &[5, h as u64, w as u64], scene.semantics.data()).unwrap();
+        for (name, p) in [("poisson", &poisson), ("paper", &paper)] {
+            let stride = 5;
+            let windows = sliding_windows(w.max(16), h.max(16), 16, stride).unwrap();
+            let (want, want_cov) = p.predict_scene(&scene, &windows, 8).unwrap();
+            for strip_rows in [16, 21, 200] {
+                let out = tmp.path().join(format!("{name}-{w}-{strip_rows}.npy"));
+                let options = TiledOptions {
+                    stride,
+                    batch: 8,
+                    strip_rows,
+                };
+                let mut calls = 0;
+                let mut rows = NpyRows::open(&sem_path).unwrap();
+                let got = p
+                    .predict_tiled(
+                        &mut rows,
+                        scene.meta.cell_m,
+                        &options,
+                        std::slice::from_ref(&out),
+                        &mut |_, _| calls += 1,
+                    )
+                    .unwrap();
+                assert_eq!((got.width, got.height), (w, h));
+                assert_eq!(got.windows, windows.len());
+                assert!((got.coverage - want_cov).abs() < 1e-12);
+                assert!(calls > 0);
+                let (shape, data) = read_npy(&out).unwrap();
+                assert_eq!(shape, [h, w]);
+                let diff = max_abs_diff(&data, want[0].data());
+                let peak = want[0].max();
+                assert!(
+                    diff <= 1e-5 * peak,
+                    "{name} {w}x{h} strips of {strip_rows}: max diff {diff} (peak {peak})"
+                );
+                let sum: f64 = data.iter().map(|&v| v as f64).sum();
+                assert!((sum - 1.0).abs() < 1e-4, "{name}: sums to {sum}");
+            }
+        }
+    }
+    // A map whose channels are not the model's is refused before any work.
+    let wrong = Layers::zeros(3, 20, 20);
+    let mut rows = &wrong;
+    let out = tmp.path().join("wrong.npy");
+    let options = TiledOptions {
+        stride: 4,
+        batch: 8,
+        strip_rows: 16,
+    };
+    let err = paper
+        .predict_tiled(
+            &mut rows,
+            0.4,
+            &options,
+            std::slice::from_ref(&out),
+            &mut |_, _| {},
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("3 semantic channels"), "{err}");
+    assert!(!out.exists());
+}

@@ -27,9 +27,6 @@ pub struct DemoArgs {
     /// The short version (about 2 minutes; what CI runs).
     #[arg(long)]
     pub quick: bool,
-    /// flex (CPU), wgpu, cuda or auto.
-    #[arg(long, default_value = "flex")]
-    pub device: String,
 }
 
 /// Parses cross-validation flags exactly as `semapp eval crossval` would.
@@ -134,8 +131,6 @@ pub fn run(args: DemoArgs) -> Result<()> {
         // Hellinger loss: clearly better than max-scaled MSE on these scenes (docs/sim.md).
         "--target-scale",
         "sqrt",
-        "--device",
-        &args.device,
     ])
     .context("internal: demo cross-validation flags")?;
     let report = crate::evaluate::crossval(&line.args)?;

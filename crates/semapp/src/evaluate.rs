@@ -278,7 +278,7 @@ pub(crate) fn crossval(a: &CrossvalArgs) -> Result<semapp_core::eval::report::Cr
 fn crossval_setup(
     a: &CrossvalArgs,
 ) -> Result<(CrossvalConfig, Vec<Scene>, semapp_core::models::Device)> {
-    let device = a.flags.device.device()?;
+    let device = crate::device()?;
     let names = list_scenes(&a.data)?;
     let scenes: Vec<Scene> = names
         .iter()

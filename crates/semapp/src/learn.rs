@@ -10,16 +10,10 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
 use semapp_core::baselines::LogLinearConfig;
-use semapp_core::crops::{random_windows, sliding_windows, CropSampler, Symmetry};
-use semapp_core::dataset::{list_scenes, write_npy, Scene, Target};
-use semapp_core::grid::Grid;
-use semapp_core::import::{import_map, ImportOptions, MapSource};
-use semapp_core::metrics::{score, GroundDistance};
+use semapp_core::crops::{CropSampler, Symmetry};
+use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::models::{device_by_name, ModelKind, ModelSpec};
 use semapp_core::objective::{Objective, TargetScale};
-use semapp_core::predict::{Predictor, Stitching};
-use semapp_core::rendering::{render_comparison, render_heatmap};
-use semapp_core::semantics::ClassSet;
 use semapp_core::train::{EpochRecord, Recipe, Selection, TrainConfig, TrainObserver, Trainer};
 
 #[derive(Args)]
@@ -36,16 +30,16 @@ pub struct TrainArgs {
     /// Dataset directory.
     #[arg(long, required_unless_present = "resume")]
     pub data: Option<PathBuf>,
-    /// semapp2 (ViT), mae-semapp2 (ViT with masking) or semapp (FC-DenseNet).
-    #[arg(long, default_value = "semapp2")]
-    pub model: String,
-    /// ViT: tiny, small, base, large (decoder depth 8), large-paper (depth 1), huge.
-    /// CNN: cnn31, fcdensenet56, fcdensenet67, fcdensenet103. Default: tiny / cnn31.
-    #[arg(long)]
-    pub preset: Option<String>,
+    /// The network.
+    #[arg(long, value_enum, default_value_t = ModelArg::Semapp2)]
+    pub model: ModelArg,
+    /// Its size: a ViT preset for semapp2 / mae-semapp2, a CNN one for
+    /// semapp. Default: tiny / cnn31.
+    #[arg(long, value_enum)]
+    pub preset: Option<PresetArg>,
     /// Targets, comma-separated (one output channel each): occupancy, dwell, stops, speed.
-    #[arg(long, default_value = "occupancy")]
-    pub target: String,
+    #[arg(long, value_delimiter = ',', default_value = "occupancy")]
+    pub target: Vec<Target>,
     /// Held-out test scene (never used for training or validation).
     #[arg(long)]
     pub test: Option<String>,
@@ -128,9 +122,6 @@ pub struct TrainingFlags {
     /// Seed of the split, crops, initialisation, shuffling and masks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Where the network runs.
-    #[arg(long, value_enum, default_value_t = DeviceArg::Flex)]
-    pub device: DeviceArg,
 }
 
 /// `--target-scale`.
@@ -151,6 +142,87 @@ pub enum SelectBy {
     Loss,
     /// KL of whole-map predictions of the validation maps, the score (distributions only).
     Kl,
+}
+
+/// `--model`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModelArg {
+    /// The ViT autoencoder of Falqueto et al. 2024.
+    #[value(alias = "vit")]
+    Semapp2,
+    /// semapp2 trained on masked patches (MAE).
+    #[value(name = "mae-semapp2", alias = "mae")]
+    MaeSemapp2,
+    /// The FC-DenseNet CNN of Rudenko et al. 2021.
+    #[value(alias = "cnn")]
+    Semapp,
+}
+
+impl ModelArg {
+    pub fn kind(self) -> ModelKind {
+        match self {
+            ModelArg::Semapp2 => ModelKind::Semapp2,
+            ModelArg::MaeSemapp2 => ModelKind::MaeSemapp2,
+            ModelArg::Semapp => ModelKind::Semapp,
+        }
+    }
+}
+
+/// `--preset`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PresetArg {
+    /// ViT, embedding 192, depth 6 (the CPU default).
+    Tiny,
+    /// ViT, embedding 384, depth 12.
+    Small,
+    /// ViT, embedding 768, depth 12.
+    Base,
+    /// ViT, embedding 1024, depth 24, decoder depth 8.
+    Large,
+    /// ViT large with the paper's decoder of depth 1.
+    LargePaper,
+    /// ViT, embedding 1280, depth 32.
+    Huge,
+    /// FC-DenseNet with 31 layers (the CPU default).
+    Cnn31,
+    Fcdensenet56,
+    Fcdensenet67,
+    Fcdensenet103,
+}
+
+impl PresetArg {
+    fn is_cnn(self) -> bool {
+        matches!(
+            self,
+            PresetArg::Cnn31
+                | PresetArg::Fcdensenet56
+                | PresetArg::Fcdensenet67
+                | PresetArg::Fcdensenet103
+        )
+    }
+
+    /// The preset's name for `kind`, or its default; a CNN preset for a ViT
+    /// (or the reverse) is refused before any work.
+    pub fn for_model(preset: Option<Self>, kind: ModelKind) -> Result<String> {
+        let Some(p) = preset else {
+            return Ok(kind.default_preset().to_owned());
+        };
+        let name = clap::ValueEnum::to_possible_value(&p)
+            .map(|v| v.get_name().to_owned())
+            .unwrap_or_default();
+        if p.is_cnn() != (kind == ModelKind::Semapp) {
+            bail!(
+                "--preset {name} is a {} preset; {kind} takes {}",
+                if p.is_cnn() { "CNN" } else { "ViT" },
+                if kind == ModelKind::Semapp {
+                    "cnn31, fcdensenet56, fcdensenet67 or fcdensenet103"
+                } else {
+                    "tiny, small, base, large, large-paper or huge"
+                }
+            );
+        }
+        Ok(name)
+    }
 }
 
 /// `--device`.
@@ -280,62 +352,6 @@ impl TrainingFlags {
     }
 }
 
-#[derive(Args)]
-#[command(
-    after_help = "Examples:\n  semapp predict --run runs/coupa3 --data data/sdd13 --scene stanford_coupa3 --out pred/\n  \
-    semapp predict --run runs/coupa3 --map plaza.png --classes sdd13 --metres-per-pixel 0.05 --out pred/"
-)]
-pub struct PredictArgs {
-    /// Run directory of a trained model.
-    #[arg(long)]
-    pub run: PathBuf,
-    /// Dataset holding the scene to predict.
-    #[arg(long, requires = "scene", conflicts_with = "map")]
-    pub data: Option<PathBuf>,
-    #[arg(long)]
-    pub scene: Option<String>,
-    /// A bare map instead: colour or index PNG.
-    #[arg(long, requires = "metres_per_pixel")]
-    pub map: Option<PathBuf>,
-    #[arg(long, default_value = "sdd13")]
-    pub classes: String,
-    #[arg(long)]
-    pub metres_per_pixel: Option<f64>,
-    #[arg(long)]
-    pub shades: Option<PathBuf>,
-    #[arg(long)]
-    pub reference: Option<PathBuf>,
-    /// Output directory (.npy grids and PNGs).
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Sliding-window stride in cells (default: a quarter of the crop).
-    #[arg(long)]
-    pub stride: Option<usize>,
-    /// The paper's placement instead: this many random crops (it used 200).
-    #[arg(long)]
-    pub random_crops: Option<usize>,
-    /// Test-time augmentation: predict every window under the 8 rotations
-    /// and mirrorings of the square, and average (8x the work; a little
-    /// closer to the truth on SDD, see docs/results/sdd13-context).
-    #[arg(long)]
-    pub tta: bool,
-    /// Weight overlapping windows towards their centres, where they see
-    /// the most context, instead of equally.
-    #[arg(long)]
-    pub taper: bool,
-    #[arg(long, default_value_t = 32)]
-    pub batch: usize,
-    /// Use the last epoch's weights instead of the best.
-    #[arg(long)]
-    pub last: bool,
-    /// Where the network runs.
-    #[arg(long, value_enum, default_value_t = DeviceArg::Flex)]
-    pub device: DeviceArg,
-    /// Pixels per cell of the pictures.
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=64))]
-    pub px_per_cell: u32,
-}
-
 /// A comma-separated list, trimmed, without empty items.
 pub(crate) fn list(spec: &str) -> Vec<String> {
     spec.split(',')
@@ -395,7 +411,7 @@ impl TrainObserver for BarObserver {
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
-    let device = args.flags.device.device()?;
+    let device = crate::device()?;
     let observer = BarObserver::new();
     if let Some(dir) = &args.resume {
         let trainer = Trainer::open(dir, device)?;
@@ -414,11 +430,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let (Some(data), Some(out)) = (&args.data, &args.out) else {
         bail!("--data and --out are required (or --resume)");
     };
-    let kind = ModelKind::parse(&args.model)?;
-    let targets: Vec<Target> = list(&args.target)
-        .iter()
-        .map(|t| t.parse::<Target>().map_err(anyhow::Error::msg))
-        .collect::<Result<_>>()?;
+    let kind = args.model.kind();
+    let preset = PresetArg::for_model(args.preset, kind)?;
+    let targets = args.target.clone();
     let scenes = read_scenes(data)?;
     let with_gt: Vec<&Scene> = scenes
         .iter()
@@ -469,15 +483,15 @@ pub fn train(args: TrainArgs) -> Result<()> {
     if train_scenes.is_empty() {
         bail!(
             "no training scene left (scenes with {} ground truth that fit a {} crop)",
-            args.target,
+            targets
+                .iter()
+                .map(|t| t.name())
+                .collect::<Vec<_>>()
+                .join(" and "),
             args.flags.crop_size
         );
     }
     let in_channels = scenes[0].semantics.channels();
-    let preset = args
-        .preset
-        .clone()
-        .unwrap_or_else(|| kind.default_preset().to_owned());
     let spec = ModelSpec::new(
         kind,
         &preset,
@@ -554,120 +568,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn predict(args: PredictArgs) -> Result<()> {
-    let device = args.device.device()?;
-    let predictor = Predictor::load(&args.run, args.last, device)?.with_stitching(Stitching {
-        symmetries: if args.tta {
-            Symmetry::ALL.to_vec()
-        } else {
-            Vec::new()
-        },
-        taper: args.taper,
-    });
-    let scene = match (&args.data, &args.scene, &args.map) {
-        (Some(d), Some(s), _) => Scene::read(&d.join(s))?,
-        (None, _, Some(map)) => {
-            let src = MapSource {
-                name: map
-                    .file_stem()
-                    .map(|s| {
-                        s.to_string_lossy().replace(
-                            |c: char| !c.is_ascii_alphanumeric() && c != '-' && c != '_',
-                            "_",
-                        )
-                    })
-                    .unwrap_or_else(|| "map".into()),
-                map: map.clone(),
-                class_set: ClassSet::resolve(&args.classes)?,
-                metres_per_pixel: args.metres_per_pixel.unwrap_or(0.0),
-                shades: args.shades.clone(),
-                tracks: None,
-                reference: args.reference.clone(),
-            };
-            import_map(&src, &ImportOptions::default())?
-        }
-        _ => bail!("give --data and --scene, or --map"),
-    };
-    if scene.semantics.channels() != predictor.spec.in_channels() {
-        bail!(
-            "scene {} has {} semantic channels ({}), the model was trained on {}",
-            scene.meta.name,
-            scene.semantics.channels(),
-            scene.meta.class_set.name,
-            predictor.spec.in_channels()
-        );
-    }
-    let size = predictor.crop_size;
-    let (w, h) = (scene.meta.width.max(size), scene.meta.height.max(size));
-    let windows = match args.random_crops {
-        Some(n) => random_windows(w, h, size, n, 0),
-        None => sliding_windows(w, h, size, args.stride.unwrap_or((size / 4).max(1)))?,
-    };
-    let bar = crate::progress_bar(1, "predicting");
-    let start = Instant::now();
-    let (grids, coverage) = predictor.predict_scene(&scene, &windows, args.batch)?;
-    bar.finish_and_clear();
-    println!(
-        "{}: {} windows of {size} cells in {:.2} s, coverage {:.1}%",
-        scene.meta.name,
-        windows.len(),
-        start.elapsed().as_secs_f64(),
-        100.0 * coverage
-    );
-    std::fs::create_dir_all(&args.out)?;
-    let name = &scene.meta.name;
-    for (grid, &t) in grids.iter().zip(&predictor.spec.targets) {
-        let npy = args.out.join(format!("{name}_{t}.npy"));
-        write_npy(
-            &npy,
-            &[grid.height() as u64, grid.width() as u64],
-            grid.data(),
-        )?;
-        save_png(
-            &render_heatmap(grid, args.px_per_cell, None),
-            &args.out.join(format!("{name}_{t}.png")),
-        )?;
-        if let Some(r) = &scene.reference {
-            save_png(
-                &render_heatmap(grid, args.px_per_cell, Some(r)),
-                &args.out.join(format!("{name}_{t}_overlay.png")),
-            )?;
-        }
-        if let Some(truth) = scene.target(t) {
-            if t.is_distribution() {
-                let s = score(truth, grid, scene.meta.cell_m, GroundDistance::Manhattan)?;
-                println!("{t} vs ground truth:");
-                for line in s.to_string().lines() {
-                    println!("    {line}");
-                }
-                save_png(
-                    &render_comparison(truth, grid, args.px_per_cell),
-                    &args.out.join(format!("{name}_{t}_vs_truth.png")),
-                )?;
-            } else {
-                println!(
-                    "{t}: mean absolute error {:.3} m/s over cells with ground truth",
-                    speed_mae(truth, grid)
-                );
-            }
-        }
-    }
-    println!("wrote predictions to {}", args.out.display());
-    Ok(())
-}
-
-fn speed_mae(truth: &Grid, pred: &Grid) -> f64 {
-    let (mut s, mut n) = (0.0, 0usize);
-    for (&t, &p) in truth.data().iter().zip(pred.data()) {
-        if t > 0.0 {
-            s += (t - p).abs() as f64;
-            n += 1;
-        }
-    }
-    s / n.max(1) as f64
-}
-
-fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
+pub(crate) fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
     img.save(path)
         .with_context(|| format!("writing {}", path.display()))
 }

@@ -6,6 +6,7 @@ mod example;
 mod export;
 mod inspect;
 mod learn;
+mod predict;
 mod simulate;
 mod weights;
 
@@ -23,6 +24,8 @@ use semapp_core::import::{
 use semapp_core::priors::{BoxSmoothing, PriorOptions, PriorSmoothing};
 use semapp_core::semantics::{ClassSet, ColourTolerance};
 
+use learn::DeviceArg;
+
 #[derive(Parser)]
 #[command(
     name = "semapp",
@@ -37,8 +40,24 @@ use semapp_core::semantics::{ClassSet, ColourTolerance};
         synthetic cities; `semapp example` the data path on one hand-made scene."
 )]
 struct Cli {
+    /// Where the networks run: flex (CPU), wgpu or cuda (builds with those
+    /// features, see the README), or auto (the best this build has).
+    #[arg(long, global = true, value_enum, default_value_t = DeviceArg::Flex)]
+    device: DeviceArg,
+    /// Worker threads of the CPU kernels (default: one per logical CPU, or
+    /// RAYON_NUM_THREADS).
+    #[arg(long, global = true, value_parser = clap::value_parser!(u16).range(1..))]
+    threads: Option<u16>,
     #[command(subcommand)]
     command: Command,
+}
+
+/// `--device`, given once for the whole command line.
+static DEVICE: std::sync::OnceLock<DeviceArg> = std::sync::OnceLock::new();
+
+/// The device `--device` names.
+pub(crate) fn device() -> Result<semapp_core::models::Device> {
+    DEVICE.get().copied().unwrap_or(DeviceArg::Flex).device()
 }
 
 #[derive(Subcommand)]
@@ -55,7 +74,7 @@ enum Command {
     /// Train semapp2, mae-semapp2 or semapp on a dataset.
     Train(learn::TrainArgs),
     /// Predict whole-map priors with a trained model (and score them if the scene has ground truth).
-    Predict(learn::PredictArgs),
+    Predict(predict::PredictArgs),
     /// Write a grid (ground truth or prediction) for robots: nav2 maps, nav2 filter masks, a ROS bag.
     Export(export::ExportArgs),
     /// A run's weights to and from safetensors files for PyTorch.
@@ -439,17 +458,18 @@ fn main() -> Result<()> {
     // Before any thread allocates: reuse freed tensor buffers instead of
     // mapping fresh pages for each (docs/performance.md).
     semapp_core::runtime::keep_freed_memory();
+    let cli = Cli::parse();
     // The main thread works in the thread pool that the kernels split
     // their work over, instead of waiting on it (docs/performance.md).
-    semapp_core::runtime::join_thread_pool(None);
-    let cli = Cli::parse();
+    semapp_core::runtime::join_thread_pool(cli.threads.map(usize::from));
+    let _ = DEVICE.set(cli.device);
     match cli.command {
         Command::Import(cmd) => run_import(*cmd),
         Command::Inspect(args) => inspect::run(args),
         Command::Crops(args) => run_crops(args),
         Command::Score(args) => inspect::run_score(args),
         Command::Train(args) => learn::train(args),
-        Command::Predict(args) => learn::predict(args),
+        Command::Predict(args) => predict::predict(args),
         Command::Export(args) => export::run(args),
         Command::Weights(cmd) => weights::run(cmd),
         Command::Eval(cmd) => evaluate::run(cmd),

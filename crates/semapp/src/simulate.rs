@@ -35,7 +35,13 @@ pub struct SimArgs {
     /// Height in metres, if not square.
     #[arg(long)]
     pub height: Option<f64>,
-    /// Pedestrians arriving per second.
+    /// Metres per pixel of each map image: 0.4 gives one pixel per 0.4 m
+    /// cell, enough for a city-sized map (e.g. --size 2000) that would
+    /// otherwise take 400 million pixels.
+    #[arg(long, default_value_t = 0.1)]
+    pub map_resolution: f64,
+    /// Pedestrians arriving per second (0: the map alone, no tracks and no
+    /// ground truth: a city to predict on, e.g. --size 2000 --map-resolution 0.4).
     #[arg(long, default_value_t = 0.5)]
     pub rate: f64,
     /// Recorded seconds per scene (after a 90 s warm-up that fills the scene).
@@ -89,6 +95,7 @@ impl SimArgs {
             seed: self.seed,
             width_m: self.size,
             height_m: self.height.unwrap_or(self.size),
+            map_m_per_px: self.map_resolution,
             ..SimConfig::default()
         };
         let b = &mut cfg.behaviour;

@@ -8,7 +8,9 @@ use clap::Subcommand;
 
 use semapp_core::dataset::Target;
 use semapp_core::export::weights::{export_run, import_run, ForeignNetwork};
-use semapp_core::models::{ModelKind, ModelSpec};
+use semapp_core::models::ModelSpec;
+
+use crate::learn::{ModelArg, PresetArg};
 use semapp_core::semantics::ClassSet;
 
 #[derive(Subcommand)]
@@ -46,12 +48,12 @@ pub enum WeightsCommand {
         /// Run directory to create (refused if it holds a run).
         #[arg(long)]
         out: PathBuf,
-        /// For weights from elsewhere: semapp2, mae-semapp2 or semapp.
-        #[arg(long)]
-        model: Option<String>,
-        /// Their preset (ViT: tiny, small, base, large, large-paper, huge; CNN: cnn31, ...).
-        #[arg(long, requires = "model")]
-        preset: Option<String>,
+        /// For weights from elsewhere: their network.
+        #[arg(long, value_enum)]
+        model: Option<ModelArg>,
+        /// Their preset (default tiny / cnn31).
+        #[arg(long, value_enum, requires = "model")]
+        preset: Option<PresetArg>,
         /// Their input classes: sdd13, sdd9, ynet5 or a labelmap.txt.
         #[arg(long, default_value = "sdd13")]
         classes: String,
@@ -85,8 +87,8 @@ pub fn run(cmd: WeightsCommand) -> Result<()> {
         } => {
             let foreign = match model {
                 Some(m) => {
-                    let kind = ModelKind::parse(&m)?;
-                    let preset = preset.unwrap_or_else(|| kind.default_preset().into());
+                    let kind = m.kind();
+                    let preset = PresetArg::for_model(preset, kind)?;
                     let channels = ClassSet::resolve(&classes)?.len();
                     let spec = ModelSpec::new(kind, &preset, channels, targets, crop, patch, 0.0)?;
                     Some(ForeignNetwork {

@@ -297,6 +297,37 @@ fn train_predict_and_crossval_on_the_example_map() {
     }
     let read = |out: &str| std::fs::read(tmp.path().join(out).join("left_occupancy.npy")).unwrap();
     assert_eq!(read("pred-tta"), read("pred-back"));
+    // In strips streamed to disk: the same map, without pictures or scores.
+    let o = semapp(&[
+        "predict",
+        "--run",
+        s(&run),
+        "--data",
+        s(&ds),
+        "--scene",
+        "left",
+        "--tta",
+        "--tiled",
+        "--strip-rows",
+        "20",
+        "--out",
+        s(&tmp.path().join("pred-tiled")),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("in strips of"), "{}", text(&o));
+    let values = |out: &str| {
+        let (_, v) =
+            semapp_core::dataset::read_npy(&tmp.path().join(out).join("left_occupancy.npy"))
+                .unwrap();
+        v
+    };
+    let (tiled, whole) = (values("pred-tiled"), values("pred-tta"));
+    let peak = whole.iter().copied().fold(0f32, f32::max);
+    assert!(tiled
+        .iter()
+        .zip(&whole)
+        .all(|(a, b)| (a - b).abs() <= 1e-5 * peak));
+    assert!(!tmp.path().join("pred-tiled/left_occupancy.png").exists());
     let o = semapp(&["weights", "export", "--run", s(&ds), "--out", s(&st)]);
     assert!(
         !o.status.success() && text(&o).contains("config.json"),
@@ -462,7 +493,12 @@ fn sim_writes_importable_scenes_and_rejects_bad_settings() {
         ),
         (vec!["--origins", "sitting=1"], "not origins"),
         (vec!["--size", "5"], "at least 20 m"),
-        (vec!["--rate", "0"], "arrival rate"),
+        (vec!["--rate=-1"], "arrival rate"),
+        (
+            vec!["--size", "2000", "--rate", "0.5", "--map-resolution", "0.4"],
+            "at most 1 km²",
+        ),
+        (vec!["--size", "2000", "--rate", "0"], "million map pixels"),
     ] {
         let out = tmp.path().join("bad");
         let mut a = vec!["sim", "--out", s(&out), "--scenes", "1"];
@@ -472,6 +508,27 @@ fn sim_writes_importable_scenes_and_rejects_bad_settings() {
         assert!(text(&o).contains(needle), "{needle}: {}", text(&o));
         assert!(!out.exists(), "partial output left behind");
     }
+    // The map alone, city-sized at one pixel per cell: no tracks, no ground truth.
+    let city = tmp.path().join("city");
+    let city_data = tmp.path().join("city-data");
+    let o = semapp(&[
+        "sim",
+        "--out",
+        s(&city),
+        "--scenes",
+        "1",
+        "--size",
+        "40",
+        "--rate",
+        "0",
+        "--map-resolution",
+        "0.4",
+        "--import",
+        s(&city_data),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(city_data.join("city-000/semantics.npy").is_file());
+    assert!(!city_data.join("city-000/occupancy.npy").exists());
     // A folder that is not a simulation is never replaced.
     let o = semapp(&["sim", "--out", s(&data), "--scenes", "1", "--size", "20"]);
     assert!(!o.status.success());
@@ -496,6 +553,10 @@ fn bad_training_settings_are_refused_before_any_work() {
         ("--target-scale", "mean", "possible values"),
         ("--select-by", "val", "possible values"),
         ("--device", "gpu", "possible values"),
+        ("--threads", "0", "not in 1.."),
+        ("--model", "transformer", "possible values"),
+        ("--preset", "medium", "possible values"),
+        ("--target", "occupancy,crowds", "unknown target \"crowds\""),
     ] {
         let o = semapp(&["train", "--data", s(&data), "--out", s(&out), flag, value]);
         assert!(!o.status.success(), "{flag} {value} was accepted");
@@ -506,6 +567,37 @@ fn bad_training_settings_are_refused_before_any_work() {
         );
         assert!(!out.exists(), "{flag} {value}: a run directory was made");
     }
+    // A preset of the other family is refused before the dataset is read
+    // (the missing dataset would otherwise be the error).
+    let o = semapp(&[
+        "train",
+        "--data",
+        s(&data),
+        "--out",
+        s(&out),
+        "--model",
+        "semapp",
+        "--preset",
+        "tiny",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("--preset tiny is a ViT preset"),
+        "{}",
+        text(&o)
+    );
+    assert!(!out.exists());
+    // --device and --threads are global: before or after the subcommand.
+    let o = semapp(&[
+        "--device",
+        "gpu",
+        "train",
+        "--data",
+        s(&data),
+        "--out",
+        s(&out),
+    ]);
+    assert!(!o.status.success() && text(&o).contains("possible values"));
 }
 
 #[test]

@@ -96,13 +96,7 @@ pub fn features(semantics: &Layers, cell_m: f64, radii_m: &[f64]) -> (Vec<f32>, 
             x[i * nf + ch] = v;
         }
         // Summed-area table of this channel: O(1) box means.
-        for r in 0..h {
-            let mut row = 0f64;
-            for k in 0..w {
-                row += plane[r * w + k] as f64;
-                sat[(r + 1) * (w + 1) + k + 1] = sat[r * (w + 1) + k + 1] + row;
-            }
-        }
+        fill_summed_area(plane, w, h, &mut sat);
         for (ri, &rm) in radii_m.iter().enumerate() {
             let rad = ((rm / cell_m).round() as usize).max(1);
             let f = c + ri * c + ch;
@@ -120,6 +114,18 @@ pub fn features(semantics: &Layers, cell_m: f64, radii_m: &[f64]) -> (Vec<f32>, 
         }
     }
     (x, nf)
+}
+
+/// The summed-area table of a `w x h` plane into `sat` (`(w + 1) x (h + 1)`,
+/// first row and column 0): any box's sum in four lookups.
+fn fill_summed_area(plane: &[f32], w: usize, h: usize, sat: &mut [f64]) {
+    for r in 0..h {
+        let mut row = 0f64;
+        for k in 0..w {
+            row += plane[r * w + k] as f64;
+            sat[(r + 1) * (w + 1) + k + 1] = sat[r * (w + 1) + k + 1] + row;
+        }
+    }
 }
 
 /// One training map: standardised features and its target.
@@ -287,6 +293,79 @@ impl LogLinear {
         };
         Grid::from_vec(scene.meta.width, scene.meta.height, values)
             .ok_or_else(|| BaselineError::EmptyPrior(scene.meta.name.clone()))
+    }
+}
+
+impl LogLinear {
+    /// The largest box radius in cells: the rows of context a band of a map
+    /// needs on each side for [`LogLinear::linear_rows`].
+    pub(crate) fn halo_cells(&self, cell_m: f64) -> usize {
+        self.config
+            .radii_m
+            .iter()
+            .map(|&rm| ((rm / cell_m).round() as usize).max(1))
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// `θ · x` (plus the intercept and `offset`) for the rows `interior` of
+    /// `band`, a full-width band of a map's rows that reaches
+    /// [`LogLinear::halo_cells`] rows beyond `interior` wherever the map
+    /// does: the same values as [`LogLinear`]'s whole-map predictor, without
+    /// the whole map's feature matrix (one summed-area table per channel of
+    /// the band instead). `offset` has one value per interior cell.
+    pub(crate) fn linear_rows(
+        &self,
+        band: &Layers,
+        interior: std::ops::Range<usize>,
+        cell_m: f64,
+        offset: &[f64],
+    ) -> Vec<f64> {
+        let (c, w, h) = (band.channels(), band.width(), band.height());
+        let rads: Vec<usize> = self
+            .config
+            .radii_m
+            .iter()
+            .map(|&rm| ((rm / cell_m).round() as usize).max(1))
+            .collect();
+        let sats: Vec<Vec<f64>> = (0..c)
+            .map(|ch| {
+                let mut sat = vec![0f64; (w + 1) * (h + 1)];
+                fill_summed_area(band.channel(ch), w, h, &mut sat);
+                sat
+            })
+            .collect();
+        let mut z = Vec::with_capacity(interior.len() * w);
+        for r in interior {
+            for k in 0..w {
+                // Features in the order of `features`: own fractions, then
+                // each radius's box means; summed in that order.
+                let mut acc = 0f64;
+                let mut term = |f: usize, v: f32| {
+                    let x = ((v as f64 - self.mean[f]) / self.std[f]).clamp(self.lo[f], self.hi[f]);
+                    acc += x * self.weights[f];
+                };
+                for ch in 0..c {
+                    term(ch, band.channel(ch)[r * w + k]);
+                }
+                for (ri, &rad) in rads.iter().enumerate() {
+                    let (r0, r1) = (r.saturating_sub(rad), (r + rad + 1).min(h));
+                    let (k0, k1) = (k.saturating_sub(rad), (k + rad + 1).min(w));
+                    for (ch, sat) in sats.iter().enumerate() {
+                        let s = sat[r1 * (w + 1) + k1]
+                            - sat[r0 * (w + 1) + k1]
+                            - sat[r1 * (w + 1) + k0]
+                            + sat[r0 * (w + 1) + k0];
+                        term(c + ri * c + ch, (s / ((r1 - r0) * (k1 - k0)) as f64) as f32);
+                    }
+                }
+                z.push(self.intercept + acc);
+            }
+        }
+        for (z, o) in z.iter_mut().zip(offset) {
+            *z += o;
+        }
+        z
     }
 }
 

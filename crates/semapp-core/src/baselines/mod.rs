@@ -7,8 +7,12 @@ pub mod loglinear;
 
 pub use loglinear::{LogLinear, LogLinearConfig};
 
+mod banded;
+
+pub use banded::BandedPrior;
+
 use crate::dataset::{Scene, Target};
-use crate::grid::Grid;
+use crate::grid::{Grid, Layers};
 use crate::semantics::ChannelKind;
 
 #[derive(Debug, thiserror::Error)]
@@ -21,6 +25,8 @@ pub enum BaselineError {
     ClassSetMismatch(String, String),
     #[error("the class prior is zero everywhere on scene \"{0}\"")]
     EmptyPrior(String),
+    #[error(transparent)]
+    Read(#[from] crate::dataset::DatasetError),
 }
 
 /// The semantic class prior: each exclusive class's mean ground-truth
@@ -104,19 +110,29 @@ impl ClassPrior {
 
     pub fn predict(&self, scene: &Scene) -> Result<Grid, BaselineError> {
         let (w, h) = (scene.meta.width, scene.meta.height);
-        let mut g = Grid::zeros(w, h);
-        for (c, &d) in self.density.iter().enumerate() {
-            if d == 0.0 || c >= scene.semantics.channels() {
-                continue;
-            }
-            for (v, &f) in g.data_mut().iter_mut().zip(scene.semantics.channel(c)) {
-                *v += (f as f64 * d) as f32;
-            }
-        }
+        let mut g = Grid::from_vec(w, h, self.unnormalised(&scene.semantics))
+            .ok_or_else(|| BaselineError::EmptyPrior(scene.meta.name.clone()))?;
         if self.target.is_distribution() && !g.normalize_sum() {
             return Err(BaselineError::EmptyPrior(scene.meta.name.clone()));
         }
         Ok(g)
+    }
+}
+
+impl ClassPrior {
+    /// `Σ_c fraction_c · density_c` per cell of `semantics` (any rows of a
+    /// map): the prediction before it is normalised over the map.
+    pub(crate) fn unnormalised(&self, semantics: &Layers) -> Vec<f32> {
+        let mut g = vec![0f32; semantics.width() * semantics.height()];
+        for (c, &d) in self.density.iter().enumerate() {
+            if d == 0.0 || c >= semantics.channels() {
+                continue;
+            }
+            for (v, &f) in g.iter_mut().zip(semantics.channel(c)) {
+                *v += (f as f64 * d) as f32;
+            }
+        }
+        g
     }
 }
 

@@ -17,6 +17,10 @@ use crate::models::vit::mask_rng;
 use crate::models::{batch_tensor, unbatch, ModelSpec, ModelsError, Network, PatchMask};
 use crate::objective::{output, Objective, TargetScale, SPEED_SCALE_MPS};
 
+mod tiled;
+
+pub use tiled::{TiledOptions, TiledSummary};
+
 #[derive(Debug, thiserror::Error)]
 pub enum PredictError {
     #[error(transparent)]
@@ -31,6 +35,8 @@ pub enum PredictError {
     Setup(String),
     #[error("the run's prior: {0}")]
     Prior(#[from] BaselineError),
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
 }
 
 type Result<T> = std::result::Result<T, PredictError>;
@@ -119,12 +125,40 @@ impl MapPredictor<'_> {
             padded.width(),
             padded.height(),
         );
-        let views = self.stitching.views();
         let weights = self.stitching.taper.then(|| taper_weights(size));
-        let jobs: Vec<(CropWindow, Symmetry)> = windows
+        let jobs = self.jobs(windows);
+        self.window_outputs(&padded, 0, &jobs, batch, |w, p| {
+            asm.add_weighted(w, &p, weights.as_deref())
+        })?;
+        let coverage = asm.coverage();
+        let full = asm.finish();
+        Ok((
+            full.window(0, 0, semantics.width(), semantics.height()),
+            coverage,
+        ))
+    }
+
+    /// Every window under every view of the stitching, window by window.
+    pub(crate) fn jobs(&self, windows: &[CropWindow]) -> Vec<(CropWindow, Symmetry)> {
+        let views = self.stitching.views();
+        windows
             .iter()
             .flat_map(|&w| views.iter().map(move |&v| (w, v)))
-            .collect();
+            .collect()
+    }
+
+    /// Runs the network on `jobs` (windows in map coordinates, cut from
+    /// `region`, which holds the map's rows from `region_row0`) and hands
+    /// each window's output, mapped back from its view and to the max
+    /// scale, to `sink`, in the order of `jobs`.
+    pub(crate) fn window_outputs(
+        &self,
+        region: &Layers,
+        region_row0: usize,
+        jobs: &[(CropWindow, Symmetry)],
+        batch: usize,
+        mut sink: impl FnMut(CropWindow, Layers) -> std::result::Result<(), CropsError>,
+    ) -> Result<()> {
         // As few batches as `batch` allows, all but the last of one size
         // (40 windows at batch 32 run as 20 + 20, not 32 + 8): a small last
         // batch runs its products at a fraction of the others' rate.
@@ -132,7 +166,7 @@ impl MapPredictor<'_> {
         for chunk in jobs.chunks(jobs.len().div_ceil(batches).max(1)) {
             let crops: Vec<Layers> = chunk
                 .iter()
-                .map(|(w, v)| v.apply(&padded.window(w.col, w.row, w.size, w.size)))
+                .map(|(w, v)| v.apply(&region.window(w.col, w.row - region_row0, w.size, w.size)))
                 .collect();
             let refs: Vec<&Layers> = crops.iter().collect();
             let x = batch_tensor(&refs, self.device);
@@ -149,15 +183,10 @@ impl MapPredictor<'_> {
                         }
                     }
                 }
-                asm.add_weighted(*w, &p, weights.as_deref())?;
+                sink(*w, p)?;
             }
         }
-        let coverage = asm.coverage();
-        let full = asm.finish();
-        Ok((
-            full.window(0, 0, semantics.width(), semantics.height()),
-            coverage,
-        ))
+        Ok(())
     }
 
     /// Physical units from [`MapPredictor::assemble`]'s output: distributions

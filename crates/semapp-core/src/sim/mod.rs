@@ -78,15 +78,26 @@ impl SimConfig {
         if self.scenes == 0 {
             return bad("at least one scene".into());
         }
-        if !(self.width_m >= 20.0 && self.height_m >= 20.0) || self.width_m * self.height_m > 1e6 {
+        if !(self.width_m >= 20.0 && self.height_m >= 20.0) || self.width_m * self.height_m > 2.5e7
+        {
             return bad(format!(
-                "scene size {}x{} m: each side at least 20 m, at most 1 km² in all",
+                "scene size {}x{} m: each side at least 20 m, at most 25 km² in all",
                 self.width_m, self.height_m
             ));
         }
-        if !(self.map_m_per_px > 0.0 && self.map_m_per_px <= 0.2) {
+        if !(self.map_m_per_px > 0.0 && self.map_m_per_px <= 0.4) {
             return bad(format!(
-                "map resolution {} m/px: use (0, 0.2] (cells are 0.4 m)",
+                "map resolution {} m/px: use (0, 0.4] (cells are 0.4 m)",
+                self.map_m_per_px
+            ));
+        }
+        // Pixels are held several times over while a map is drawn and walked.
+        let pixels = (self.width_m / self.map_m_per_px) * (self.height_m / self.map_m_per_px);
+        if pixels > 1e8 {
+            return bad(format!(
+                "{:.0} million map pixels at {} m/px: at most 100 million (raise the \
+                 map resolution, e.g. 0.4 m/px for a city-sized map)",
+                pixels / 1e6,
                 self.map_m_per_px
             ));
         }
@@ -96,8 +107,20 @@ impl SimConfig {
                 self.video_m_per_px
             ));
         }
-        if !(b.arrival_rate > 0.0 && b.arrival_rate <= 20.0) {
-            return bad(format!("arrival rate {}/s: use (0, 20]", b.arrival_rate));
+        if !(b.arrival_rate >= 0.0 && b.arrival_rate <= 20.0) {
+            return bad(format!(
+                "arrival rate {}/s: use [0, 20] (0: the map alone)",
+                b.arrival_rate
+            ));
+        }
+        // Routing keeps fields over the map for its places, whose number
+        // grows with the area: pedestrians are walked on town-sized maps only.
+        if b.arrival_rate > 0.0 && self.width_m * self.height_m > 1e6 {
+            return bad(format!(
+                "scene size {}x{} m: pedestrians are simulated on at most 1 km²; \
+                 for a larger city give --rate 0 (the map alone, to predict on)",
+                self.width_m, self.height_m
+            ));
         }
         if !(b.duration_s > 0.0 && b.duration_s <= 7200.0 && b.warmup_s >= 0.0) {
             return bad(format!(
@@ -148,7 +171,16 @@ pub fn simulate_scene(cfg: &SimConfig, index: usize) -> SimScene {
         m_per_px: cfg.map_m_per_px,
     };
     let map = generate_city(&layout, &mut rng);
-    let (tracks, stats) = simulate_pedestrians(&map, &cfg.behaviour, &mut rng);
+    let (tracks, stats) = if cfg.behaviour.arrival_rate > 0.0 {
+        simulate_pedestrians(&map, &cfg.behaviour, &mut rng)
+    } else {
+        let none = WalkStats {
+            pedestrians: 0,
+            places: 0,
+            unroutable: 0,
+        };
+        (TrackSet::default(), none)
+    };
     SimScene {
         name,
         map,
@@ -382,7 +414,8 @@ pub fn import_simulation(dir: &Path, opts: &ImportOptions) -> Result<Vec<Scene>>
                 class_set: ClassSet::sdd13(),
                 metres_per_pixel: manifest.config.map_m_per_px,
                 shades: Some(d.join(SHADES_FILE)),
-                tracks: Some(TrackSource::Sdd {
+                // A map simulated without pedestrians has no ground truth.
+                tracks: (manifest.config.behaviour.arrival_rate > 0.0).then(|| TrackSource::Sdd {
                     path: d.join(ANNOTATIONS_FILE),
                     metres_per_pixel: manifest.config.video_m_per_px,
                     labels: vec!["Pedestrian".into()],
