@@ -1,4 +1,4 @@
-//! `semapp eval crossval`.
+//! `semapp eval`: cross-validation, ablations and merged reports.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 
-use crate::learn::{list, BarObserver};
+use crate::train::{list, BarObserver};
 use semapp_core::baselines::LogLinearConfig;
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::eval::crossval::{
@@ -97,7 +97,7 @@ pub struct CrossvalArgs {
     #[arg(long, default_value_t = 3)]
     pub val: usize,
     #[command(flatten)]
-    pub flags: crate::learn::TrainingFlags,
+    pub flags: crate::train::TrainingFlags,
     /// Sliding-window stride for whole-map prediction (default: crop / 4).
     #[arg(long)]
     pub stride: Option<usize>,
@@ -201,9 +201,9 @@ fn ablation(a: &AblationArgs) -> Result<()> {
         let mut c = a.base.clone();
         let bad = |e: String| anyhow::anyhow!("--values: {e}");
         match a.vary.as_str() {
-            "patch" => c.flags.patch = crate::learn::patch_side(v).map_err(bad)?,
-            "crop-size" => c.flags.crop_size = crate::learn::crop_side(v).map_err(bad)?,
-            "mask-ratio" => c.flags.mask_ratio = crate::learn::mask_ratio(v).map_err(bad)?,
+            "patch" => c.flags.patch = crate::train::patch_side(v).map_err(bad)?,
+            "crop-size" => c.flags.crop_size = crate::train::crop_side(v).map_err(bad)?,
+            "mask-ratio" => c.flags.mask_ratio = crate::train::mask_ratio(v).map_err(bad)?,
             "preset" => {
                 c.models = list(&c.models)
                     .iter()

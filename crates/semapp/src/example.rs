@@ -65,7 +65,7 @@ pub fn run(args: ExampleArgs) -> Result<()> {
     let scene = import_map(&src, &opts)?;
     let dataset = args.out.join("dataset");
     // The example's dataset is its own output: a rerun replaces it.
-    crate::write_dataset(&dataset, std::slice::from_ref(&scene), true)?;
+    crate::import::write_dataset(&dataset, std::slice::from_ref(&scene), true)?;
     let scene = Scene::read(&dataset.join(&scene.meta.name))?;
     let m = &scene.meta;
     println!(
@@ -92,7 +92,7 @@ pub fn run(args: ExampleArgs) -> Result<()> {
     let crops = training_crops(&scene, &sampler, &[Target::Occupancy], &Symmetry::PAPER)?;
     let crops_dir = args.out.join("crops");
     std::fs::create_dir_all(&crops_dir)?;
-    crate::inspect::save_crops(&crops_dir, &m.name, &crops)?;
+    crate::crops::save_crops(&crops_dir, &m.name, &crops)?;
     println!(
         "3/4 crops: {} windows of {}x{} cells x {} symmetries = {} samples in {}",
         sampler.per_scene,

@@ -64,7 +64,7 @@ pub struct ExportArgs {
     #[arg(long, value_delimiter = ',', default_value = "occupancy")]
     pub targets: Vec<Target>,
     /// Metres per cell (the scene's own with --data).
-    #[arg(long, value_parser = crate::learn::positive)]
+    #[arg(long, value_parser = crate::train::positive)]
     pub resolution: Option<f64>,
     /// Pose x,y,yaw (metres, radians) of the grid's lower-left corner in the map frame.
     #[arg(long, value_parser = parse_origin, default_value = "0,0,0")]
@@ -79,7 +79,7 @@ pub struct ExportArgs {
     #[arg(long, default_value_t = 1.0, value_parser = unit_quantile)]
     pub quantile: f64,
     /// Speed filter: metres per second per mask value (100 values: up to 100 x step).
-    #[arg(long, default_value_t = 0.02, value_parser = crate::learn::positive)]
+    #[arg(long, default_value_t = 0.02, value_parser = crate::train::positive)]
     pub speed_step: f64,
     /// Frame of the bag's messages.
     #[arg(long, default_value = "map")]

@@ -1,16 +1,12 @@
-//! `semapp inspect`, `semapp score` and saving crops.
+//! `semapp inspect`: a table of a dataset's scenes, and their pictures.
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::Args;
 use serde_json::json;
 
-use semapp_core::crops::Crop;
-use semapp_core::dataset::{list_scenes, read_npy, write_npy, Scene, Target};
-use semapp_core::eval::uniform_walkable_prior;
-use semapp_core::grid::Grid;
-use semapp_core::metrics::{score, GroundDistance};
+use semapp_core::dataset::{list_scenes, Scene};
 use semapp_core::rendering::render_scene;
 
 #[derive(Args)]
@@ -26,29 +22,6 @@ pub struct InspectArgs {
     /// Pixels per cell of the rendered PNGs.
     #[arg(long, default_value_t = 4)]
     pub px_per_cell: u32,
-}
-
-#[derive(Args)]
-pub struct ScoreArgs {
-    /// Dataset directory.
-    pub dataset: PathBuf,
-    /// Scene to score.
-    #[arg(long)]
-    pub scene: String,
-    /// Predicted grid (.npy, [H, W] on the scene's cells).
-    #[arg(long, required_unless_present = "uniform")]
-    pub prediction: Option<PathBuf>,
-    /// Score the uniform prior over walkable cells instead of a prediction.
-    #[arg(long, conflicts_with = "prediction")]
-    pub uniform: bool,
-    /// Ground truth to compare with (occupancy, dwell or stops: distributions).
-    #[arg(long, default_value = "occupancy")]
-    pub target: Target,
-    /// Spatial EMD with Euclidean ground distance (default Manhattan, exact).
-    #[arg(long)]
-    pub euclidean: bool,
-    #[arg(long)]
-    pub json: bool,
 }
 
 /// A scene directory itself, or every scene of a dataset directory.
@@ -145,77 +118,5 @@ pub fn run(args: InspectArgs) -> Result<()> {
     if let Some(dir) = &args.render {
         eprintln!("rendered PNGs in {}", dir.display());
     }
-    Ok(())
-}
-
-pub fn run_score(args: ScoreArgs) -> Result<()> {
-    if !args.target.is_distribution() {
-        bail!(
-            "{} is not a distribution; score occupancy, dwell or stops",
-            args.target
-        );
-    }
-    let scene = Scene::read(&args.dataset.join(&args.scene))?;
-    let truth = scene
-        .target(args.target)
-        .with_context(|| format!("scene {} has no {} ground truth", args.scene, args.target))?;
-    let prediction = match &args.prediction {
-        Some(p) => {
-            let (shape, data) = read_npy(p)?;
-            if shape != [truth.height(), truth.width()] {
-                bail!(
-                    "{}: shape {:?}, but the scene's grid is [{}, {}]",
-                    p.display(),
-                    shape,
-                    truth.height(),
-                    truth.width()
-                );
-            }
-            Grid::from_vec(truth.width(), truth.height(), data)
-                .context("prediction size mismatch")?
-        }
-        None => uniform_walkable_prior(&scene)?,
-    };
-    let ground = if args.euclidean {
-        GroundDistance::Euclidean
-    } else {
-        GroundDistance::Manhattan
-    };
-    let s = score(truth, &prediction, scene.meta.cell_m, ground)?;
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&s.to_json())?);
-    } else {
-        println!("{s}");
-    }
-    Ok(())
-}
-
-/// Writes `<scene>_inputs.npy` [N, C, S, S] and `<scene>_targets.npy` [N, T, S, S].
-pub fn save_crops(out: &Path, scene: &str, crops: &[Crop]) -> Result<()> {
-    let Some(first) = crops.first() else {
-        return Ok(());
-    };
-    let (c, t, s) = (
-        first.input.channels(),
-        first.target.channels(),
-        first.input.width(),
-    );
-    let mut inputs = Vec::with_capacity(crops.len() * c * s * s);
-    let mut targets = Vec::with_capacity(crops.len() * t * s * s);
-    for crop in crops {
-        inputs.extend_from_slice(crop.input.data());
-        targets.extend_from_slice(crop.target.data());
-    }
-    let n = crops.len() as u64;
-    write_npy(
-        &out.join(format!("{scene}_inputs.npy")),
-        &[n, c as u64, s as u64, s as u64],
-        &inputs,
-    )?;
-    write_npy(
-        &out.join(format!("{scene}_targets.npy")),
-        &[n, t as u64, s as u64, s as u64],
-        &targets,
-    )?;
     Ok(())
 }

@@ -16,7 +16,7 @@ use semapp_core::predict::{Predictor, Stitching, TiledOptions};
 use semapp_core::rendering::{render_comparison, render_heatmap};
 use semapp_core::semantics::ClassSet;
 
-use crate::learn::save_png;
+use crate::train::save_png;
 
 #[derive(Args)]
 #[command(

@@ -70,7 +70,7 @@ fn weights(spec: &str, flag: &str) -> Result<PlaceWeights> {
         entrance: 0.0,
         sitting: 0.0,
     };
-    for part in crate::learn::list(spec) {
+    for part in crate::train::list(spec) {
         let Some((k, v)) = part.split_once('=') else {
             bail!("{flag} {spec}: expected name=weight pairs such as border=0.5,entrance=0.5");
         };
@@ -136,7 +136,7 @@ pub fn import_scenes(dir: &Path, opts: &ImportOptions) -> Result<Vec<Scene>> {
 /// Imports a simulation folder into a dataset (replacing scenes of the same name if `overwrite`).
 pub fn import(dir: &Path, dataset: &Path, opts: &ImportOptions, overwrite: bool) -> Result<usize> {
     let scenes = import_scenes(dir, opts)?;
-    crate::write_dataset(dataset, &scenes, overwrite)?;
+    crate::import::write_dataset(dataset, &scenes, overwrite)?;
     Ok(scenes.len())
 }
 

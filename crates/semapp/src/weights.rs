@@ -10,7 +10,7 @@ use semapp_core::dataset::Target;
 use semapp_core::export::weights::{export_run, import_run, ForeignNetwork};
 use semapp_core::models::ModelSpec;
 
-use crate::learn::{ModelArg, PresetArg};
+use crate::train::{ModelArg, PresetArg};
 use semapp_core::semantics::ClassSet;
 
 #[derive(Subcommand)]
@@ -58,10 +58,10 @@ pub enum WeightsCommand {
         #[arg(long, default_value = "sdd13")]
         classes: String,
         /// Their crop side in cells.
-        #[arg(long, default_value_t = 64, value_parser = crate::learn::crop_side)]
+        #[arg(long, default_value_t = 64, value_parser = crate::train::crop_side)]
         crop: usize,
         /// Their patch side in cells (ViTs).
-        #[arg(long, default_value_t = 8, value_parser = crate::learn::patch_side)]
+        #[arg(long, default_value_t = 8, value_parser = crate::train::patch_side)]
         patch: usize,
         /// Their outputs, in order (comma-separated).
         #[arg(long, value_delimiter = ',', default_value = "occupancy")]

@@ -1,4 +1,4 @@
-//! `semapp train` and `semapp predict`.
+//! `semapp train`, and the training flags and value lists the other subcommands share.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
