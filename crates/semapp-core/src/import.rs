@@ -62,8 +62,24 @@ pub struct ImportOptions {
     pub cell_m: f64,
     pub tolerance: ColourTolerance,
     pub priors: PriorOptions,
-    /// Pixels per cell of the stored reference image (0: store none).
+    /// Pixels per cell of the stored reference image (0: store none;
+    /// fewer on a map too large for [`REFERENCE_MAX_PIXELS`]).
     pub reference_px_per_cell: u32,
+}
+
+/// The most pixels a scene's reference image is given: a picture to look
+/// at, not data; a city-sized map at 4 pixels per cell would take minutes
+/// and gigabytes to resample and encode.
+pub const REFERENCE_MAX_PIXELS: usize = 1 << 24;
+
+/// Pixels per cell of the reference image of `spec`: at most `wanted`, and
+/// no more than [`REFERENCE_MAX_PIXELS`] in all (0: none fits).
+fn reference_px(wanted: u32, spec: &GridSpec) -> u32 {
+    let cells = spec.width * spec.height;
+    (0..=wanted)
+        .rev()
+        .find(|&px| cells * (px as usize).pow(2) <= REFERENCE_MAX_PIXELS)
+        .unwrap_or(0)
 }
 
 impl Default for ImportOptions {
@@ -284,14 +300,10 @@ fn import_semapp2_map(
         files.push(occ_csv.display().to_string());
     }
     let ref_path = dir.join("reference.png");
-    let reference = if opts.reference_px_per_cell > 0 && ref_path.is_file() {
+    let px = reference_px(opts.reference_px_per_cell, &spec);
+    let reference = if px > 0 && ref_path.is_file() {
         let img = read_reference(&ref_path)?;
-        Some(grid_reference(
-            &img,
-            scale.map_m_per_px,
-            &spec,
-            opts.reference_px_per_cell,
-        ))
+        Some(grid_reference(&img, scale.map_m_per_px, &spec, px))
     } else {
         None
     };
@@ -392,13 +404,9 @@ pub fn import_sdd(
             };
             let priors = build_priors(&tracks, &spec, &opts.priors);
             let ref_path = vdir.join("reference.jpg");
-            let reference = if opts.reference_px_per_cell > 0 && ref_path.is_file() {
-                Some(grid_reference(
-                    &read_reference(&ref_path)?,
-                    mpp,
-                    &spec,
-                    opts.reference_px_per_cell,
-                ))
+            let px = reference_px(opts.reference_px_per_cell, &spec);
+            let reference = if px > 0 && ref_path.is_file() {
+                Some(grid_reference(&read_reference(&ref_path)?, mpp, &spec, px))
             } else {
                 None
             };
@@ -515,7 +523,10 @@ pub fn import_map(src: &MapSource, opts: &ImportOptions) -> Result<Scene> {
         }
         None => None,
     };
-    let reference = match (&src.reference, opts.reference_px_per_cell) {
+    let reference = match (
+        &src.reference,
+        reference_px(opts.reference_px_per_cell, &spec),
+    ) {
         (Some(p), px) if px > 0 => Some(grid_reference(
             &read_reference(p)?,
             src.metres_per_pixel,
@@ -556,4 +567,24 @@ pub fn import_map(src: &MapSource, opts: &ImportOptions) -> Result<Scene> {
         speed,
         reference,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reference_images_are_capped_in_pixels() {
+        let spec = |side: usize| GridSpec {
+            width: side,
+            height: side,
+            cell_m: 0.4,
+        };
+        assert_eq!(reference_px(4, &spec(200)), 4);
+        assert_eq!(reference_px(0, &spec(200)), 0);
+        // 2000² cells: 2 pixels a side give 16 million pixels, 3 too many.
+        assert_eq!(reference_px(4, &spec(2000)), 2);
+        // 5000² cells: even one pixel per cell is over the cap.
+        assert_eq!(reference_px(4, &spec(5000)), 0);
+    }
 }

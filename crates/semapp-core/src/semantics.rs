@@ -607,28 +607,42 @@ impl PixelMap {
         let ratio = cell_m / metres_per_pixel;
         let nc = set.len();
         let wx = axis_weights(w, ow, ratio);
-        // Horizontal pass straight from class indices: one scatter per pixel
-        // instead of one pass per one-hot channel.
-        let mut tmp = vec![0f32; nc * h * ow];
-        let row_len = h * ow;
-        for r in 0..h {
-            let row = &self.classes[r * w..(r + 1) * w];
-            for (k, weights) in wx.iter().enumerate() {
-                for &(i, wt) in weights {
-                    tmp[row[i] as usize * row_len + r * ow + k] += wt;
+        let wy = axis_weights(h, oh, ratio);
+        let mut out = Layers::zeros(nc, ow, oh);
+        // A band of output rows at a time, so that the horizontal pass holds
+        // the input rows of one band, not of the map (the same sums in the
+        // same order as a single band).
+        const BAND: usize = 256;
+        for o0 in (0..oh).step_by(BAND) {
+            let o1 = (o0 + BAND).min(oh);
+            let rows = wy[o0..o1].iter().flatten().map(|&(r, _)| r);
+            let (r0, r1) = rows.fold((usize::MAX, 0), |(a, b), r| (a.min(r), b.max(r + 1)));
+            if r0 >= r1 {
+                continue;
+            }
+            // Horizontal pass straight from class indices: one scatter per
+            // pixel instead of one pass per one-hot channel.
+            let band_len = (r1 - r0) * ow;
+            let mut tmp = vec![0f32; nc * band_len];
+            for r in r0..r1 {
+                let row = &self.classes[r * w..(r + 1) * w];
+                for (k, weights) in wx.iter().enumerate() {
+                    for &(i, wt) in weights {
+                        tmp[row[i] as usize * band_len + (r - r0) * ow + k] += wt;
+                    }
                 }
             }
-        }
-        let mut out = Layers::zeros(nc, ow, oh);
-        let wy = axis_weights(h, oh, ratio);
-        for c in 0..set.exclusive_count() {
-            let src = &tmp[c * row_len..(c + 1) * row_len];
-            let dst = out.channel_mut(c);
-            for (orow, weights) in wy.iter().enumerate() {
-                let d = &mut dst[orow * ow..(orow + 1) * ow];
-                for &(r, wt) in weights {
-                    for (dv, sv) in d.iter_mut().zip(&src[r * ow..(r + 1) * ow]) {
-                        *dv += sv * wt;
+            for c in 0..set.exclusive_count() {
+                let src = &tmp[c * band_len..(c + 1) * band_len];
+                let dst = out.channel_mut(c);
+                for (orow, weights) in wy[o0..o1].iter().enumerate() {
+                    let orow = o0 + orow;
+                    let d = &mut dst[orow * ow..(orow + 1) * ow];
+                    for &(r, wt) in weights {
+                        let r = r - r0;
+                        for (dv, sv) in d.iter_mut().zip(&src[r * ow..(r + 1) * ow]) {
+                            *dv += sv * wt;
+                        }
                     }
                 }
             }
@@ -716,6 +730,49 @@ mod tests {
         for cell in 0..2 {
             let s: f32 = (0..5).map(|c| l.channel(c)[cell]).sum();
             assert!((s - 1.0).abs() < 1e-6);
+        }
+    }
+
+    /// A map taller than one band of output rows: each cell's fractions are
+    /// the area-weighted class counts of the pixels it covers, computed
+    /// here cell by cell, and sum to 1.
+    #[test]
+    fn rasterize_in_bands_matches_cell_by_cell_fractions() {
+        let set = ClassSet::ynet5();
+        let (w, h) = (9usize, 1400usize);
+        let classes: Vec<u8> = (0..w * h).map(|i| ((i * 7 + i / 13) % 4) as u8).collect();
+        let pm = PixelMap {
+            width: w as u32,
+            height: h as u32,
+            classes: classes.clone(),
+            overlays: vec![],
+            snapped_off_legend: 0,
+        };
+        // 2.5 pixels per cell: cells straddle pixels, and bands.
+        let l = pm.rasterize(&set, 0.1, 0.25).unwrap();
+        let (ow, oh) = (l.width(), l.height());
+        assert!(oh > 256, "one band only: {oh} rows");
+        let wx = axis_weights(w, ow, 2.5);
+        let wy = axis_weights(h, oh, 2.5);
+        for (orow, ys) in wy.iter().enumerate() {
+            for (k, xs) in wx.iter().enumerate() {
+                let mut want = [0f64; 5];
+                for &(r, a) in ys {
+                    for &(i, b) in xs {
+                        want[classes[r * w + i] as usize] += a as f64 * b as f64;
+                    }
+                }
+                let mut total = 0f32;
+                for (c, want) in want.iter().enumerate() {
+                    let got = l.channel(c)[orow * ow + k];
+                    assert!(
+                        (got as f64 - want).abs() < 1e-5,
+                        "cell ({orow}, {k}) class {c}"
+                    );
+                    total += got;
+                }
+                assert!((total - 1.0).abs() < 1e-5);
+            }
         }
     }
 }

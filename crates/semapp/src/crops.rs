@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use semapp_core::crops::{training_crops, CropSampler, Symmetry};
+use semapp_core::crops::{training_crops, CropSampler};
 use std::path::Path;
 
 use semapp_core::crops::Crop;
@@ -26,8 +26,8 @@ pub struct CropsArgs {
     per_scene: usize,
     /// Symmetries: "paper" (identity, 3 rotations, 2 flips), "all" (the 8 of the square),
     /// "none", or a list such as "id,rot90,fliph".
-    #[arg(long, default_value = "paper")]
-    symmetries: String,
+    #[arg(long, default_value = "paper", value_parser = crate::train::symmetry_list)]
+    symmetries: crate::train::SymmetryList,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Write `<scene>_inputs.npy` [N,C,S,S] and `<scene>_targets.npy` [N,1,S,S] here.
@@ -36,7 +36,7 @@ pub struct CropsArgs {
 }
 
 pub fn run(args: CropsArgs) -> Result<()> {
-    let symmetries = Symmetry::parse_list(&args.symmetries)?;
+    let symmetries = args.symmetries.0;
     let sampler = CropSampler {
         size: args.size,
         per_scene: args.per_scene,

@@ -99,9 +99,10 @@ pub struct TrainingFlags {
     /// Fraction of patches masked while training mae-semapp2 (0 <= r < 1).
     #[arg(long, default_value_t = 0.75, value_parser = mask_ratio)]
     pub mask_ratio: f64,
-    /// "paper" (identity, 3 rotations, 2 flips), "all", "none", or a list.
-    #[arg(long, default_value = "paper")]
-    pub symmetries: String,
+    /// "paper" (identity, 3 rotations, 2 flips), "all", "none", or a list
+    /// of id, rot90, rot180, rot270, fliph, flipv, transpose, antitranspose.
+    #[arg(long, default_value = "paper", value_parser = symmetry_list)]
+    pub symmetries: SymmetryList,
     /// Base learning rate (absolute = base x batch / 256 for the ViTs).
     #[arg(long, value_parser = positive)]
     pub lr: Option<f64>,
@@ -250,6 +251,16 @@ impl DeviceArg {
     }
 }
 
+/// A list of symmetries of the square, checked when the command line is parsed.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SymmetryList(pub Vec<Symmetry>);
+
+pub(crate) fn symmetry_list(s: &str) -> std::result::Result<SymmetryList, String> {
+    Symmetry::parse_list(s)
+        .map(SymmetryList)
+        .map_err(|e| e.to_string())
+}
+
 fn at_least_one(s: &str) -> std::result::Result<usize, String> {
     match s.parse::<usize>() {
         Ok(n) if n >= 1 => Ok(n),
@@ -333,7 +344,7 @@ impl TrainingFlags {
     }
 
     pub fn symmetries(&self) -> Result<Vec<Symmetry>> {
-        Ok(Symmetry::parse_list(&self.symmetries)?)
+        Ok(self.symmetries.0.clone())
     }
 
     pub fn selection(&self) -> Selection {

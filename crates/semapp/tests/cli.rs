@@ -554,6 +554,7 @@ fn bad_training_settings_are_refused_before_any_work() {
         ("--select-by", "val", "possible values"),
         ("--device", "gpu", "possible values"),
         ("--threads", "0", "not in 1.."),
+        ("--symmetries", "id,rot45", "rot45"),
         ("--model", "transformer", "possible values"),
         ("--preset", "medium", "possible values"),
         ("--target", "occupancy,crowds", "unknown target \"crowds\""),
