@@ -16,7 +16,7 @@ use semapp_core::predict::{Predictor, Stitching, TiledOptions};
 use semapp_core::rendering::{render_comparison, render_heatmap};
 use semapp_core::semantics::ClassSet;
 
-use crate::train::save_png;
+use crate::train::{at_least_one, save_png};
 
 #[derive(Args)]
 #[command(
@@ -49,11 +49,12 @@ pub struct PredictArgs {
     /// Output directory (.npy grids and PNGs).
     #[arg(long)]
     pub out: PathBuf,
-    /// Sliding-window stride in cells (default: a quarter of the crop).
-    #[arg(long)]
+    /// Sliding-window stride in cells (default: a quarter of the crop; at
+    /// most the crop).
+    #[arg(long, value_parser = at_least_one)]
     pub stride: Option<usize>,
     /// The paper's placement instead: this many random crops (it used 200).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     pub random_crops: Option<usize>,
     /// Test-time augmentation: predict every window under the 8 rotations
     /// and mirrorings of the square, and average (8x the work; a little
@@ -64,7 +65,8 @@ pub struct PredictArgs {
     /// the most context, instead of equally.
     #[arg(long)]
     pub taper: bool,
-    #[arg(long, default_value_t = 32)]
+    /// Windows per network call.
+    #[arg(long, default_value_t = 32, value_parser = at_least_one)]
     pub batch: usize,
     /// Use the last epoch's weights instead of the best.
     #[arg(long)]

@@ -261,7 +261,7 @@ pub(crate) fn symmetry_list(s: &str) -> std::result::Result<SymmetryList, String
         .map_err(|e| e.to_string())
 }
 
-fn at_least_one(s: &str) -> std::result::Result<usize, String> {
+pub(crate) fn at_least_one(s: &str) -> std::result::Result<usize, String> {
     match s.parse::<usize>() {
         Ok(n) if n >= 1 => Ok(n),
         _ => Err(format!("\"{s}\" is not a whole number of at least 1")),
