@@ -2,14 +2,15 @@
 """The headline table of this experiment from its two report.json files.
 
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context
-    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --seeds
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --seeds [map|scene]
 
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
 leave-one-scene-out, and the maps it wins against the class prior and the
 log-linear model, with the two-sided Wilcoxon signed-rank p-value.
-With --seeds: per map (leave-one-map-out), KL of the network trained from
+With --seeds: per map (leave-one-map-out, or leave-one-scene-out with
+--seeds scene), KL of the network trained from
 seeds 0, 1 and 2, their spread, the 3-seed ensemble with and without
 test-time symmetries and tapered stitching, and the class prior.
 Standard library only.
@@ -87,7 +88,9 @@ def seeds(report):
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
     if "--seeds" in sys.argv:
-        seeds(load(root / "map"))
+        rest = sys.argv[sys.argv.index("--seeds") + 1:]
+        proto = rest[0] if rest and rest[0] in ("map", "scene") else "map"
+        seeds(load(root / proto))
         return
     reports = {"map": load(root / "map"), "scene": load(root / "scene")}
     methods = [s["method"] for s in reports["map"]["summary"]]
