@@ -5,7 +5,8 @@
     python3 docs/tables.py --check   # exit 1 if README.md is not what the results say (CI)
 
 The results table comes from the leave-one-map-out and leave-one-scene-out
-reports of docs/results/sdd13-context/ (new recipe and baselines) and the
+reports of docs/results/sdd13-context/ (new recipe and baselines, and
+MAE-semapp2 with the new recipe from its mae-map/ folder) and the
 paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-map-out
 only); the benchmark table from bench/results/latest.json. Each goes between
 its `<!-- name:begin -->` and `<!-- name:end -->` markers. Standard library only.
@@ -26,6 +27,7 @@ NAMES = {
     "semapp2-tiny-poisson-ll": "semapp2 tiny, Poisson loss, correcting the log-linear model",
     "semapp2-tiny-poisson-ll-tta-taper-ens3":
         "the same, 3 seeds averaged, test-time symmetries, tapered windows",
+    "mae-semapp2-tiny-m75-poisson-ll": "MAE-semapp2 tiny, Poisson loss, on the log-linear model",
     "semapp2-tiny": "semapp2 tiny, the paper's loss (MSE), 5 epochs",
     "mae-semapp2-tiny-m75": "MAE-semapp2 tiny (75 % masked), the paper's loss, 5 epochs",
     "semapp-cnn31": "CNN-31, the paper's loss (BCE), 2 epochs",
@@ -87,6 +89,11 @@ def results_table():
     order = [m for m in NAMES if m in methods(lomo)]
     for m in order:
         rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(lomo, m) + cell(loso, m)) + " |")
+    # Other networks with the new recipe, run leave-one-map-out on their own.
+    mae = load(CONTEXT / "mae-map/report.json")
+    for m in methods(mae) if mae is not None else []:
+        if m in NAMES and m not in order:
+            rows.append("| " + " | ".join([NAMES[m]] + cell(mae, m) + ["not run"] * 3) + " |")
     if paper is not None:
         for m in methods(paper):
             if m in ("uniform", "class-prior", "log-linear"):

@@ -3,6 +3,7 @@
 
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --seeds [map|scene]
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --versus mae-map METHOD
 
 
 For each method: mean KL(P||Q) and information gain over the class prior
@@ -13,6 +14,8 @@ With --seeds: per map (leave-one-map-out, or leave-one-scene-out with
 --seeds scene), KL of the network trained from
 seeds 0, 1 and 2, their spread, the 3-seed ensemble with and without
 test-time symmetries and tapered stitching, and the class prior.
+With --versus FOLDER METHOD: per map (leave-one-map-out), METHOD of that
+folder's report beside semapp2 and the baselines, with exact Wilcoxon p.
 Standard library only.
 """
 import json
@@ -85,8 +88,66 @@ def seeds(report):
     print("| mean | %s | |" % " | ".join(means))
 
 
+def signed_rank_p(diffs):
+    """Two-sided exact Wilcoxon signed-rank p-value (zeros dropped, ties
+    given mean ranks), by enumerating every sign pattern."""
+    d = [x for x in diffs if x != 0]
+    n = len(d)
+    if n == 0:
+        return 1.0
+    order = sorted(range(n), key=lambda i: abs(d[i]))
+    ranks = [0.0] * n
+    i = 0
+    while i < n:
+        j = i
+        while j + 1 < n and abs(d[order[j + 1]]) == abs(d[order[i]]):
+            j += 1
+        for k in range(i, j + 1):
+            ranks[order[k]] = (i + j) / 2 + 1
+        i = j + 1
+    w = sum(r for r, x in zip(ranks, d) if x > 0)
+    mid = sum(ranks) / 2
+    extreme = 0
+    for mask in range(1 << n):
+        s = sum(ranks[k] for k in range(n) if mask >> k & 1)
+        if abs(s - mid) >= abs(w - mid) - 1e-9:
+            extreme += 1
+    return extreme / (1 << n)
+
+
+def other_network(root, folder, method):
+    """Per map: `method` of `folder` against semapp2 (seed 0, the 3-seed
+    ensemble) and the baselines of the same folds, with exact Wilcoxon p."""
+    theirs = load(root / folder)
+    ours = load(root / "map")
+    kl = {}
+    for rep in (theirs, ours):
+        for r in rep["per_map"]:
+            kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    others = [(NET, "semapp2 seed 0"), (NET + "-ens3", "semapp2, 3 seeds"),
+              ("class-prior", "class prior"), ("log-linear", "log-linear")]
+    print("| map | %s | %s |" % (method, " | ".join(n for _, n in others)))
+    print("| --- |" + " --- |" * (len(others) + 1))
+    for test in sorted(kl):
+        row = kl[test]
+        print("| %s | %.3f | %s |" % (test.replace("stanford_", ""), row[method],
+                                      " | ".join("%.3f" % row[m] for m, _ in others)))
+    mean = lambda xs: sum(xs) / len(xs)
+    print("| mean | %.3f | %s |" % (mean([v[method] for v in kl.values()]),
+                                    " | ".join("%.3f" % mean([v[m] for v in kl.values()]) for m, _ in others)))
+    wins = []
+    for m, name in others:
+        d = [v[m] - v[method] for v in kl.values()]
+        wins.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
+    print("| %s better on | | %s |" % (method, " | ".join(wins)))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--versus" in sys.argv:
+        folder, method = sys.argv[sys.argv.index("--versus") + 1:][:2]
+        other_network(root, folder, method)
+        return
     if "--seeds" in sys.argv:
         rest = sys.argv[sys.argv.index("--seeds") + 1:]
         proto = rest[0] if rest and rest[0] in ("map", "scene") else "map"
