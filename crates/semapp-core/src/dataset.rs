@@ -337,7 +337,7 @@ pub fn write_npy(path: &Path, shape: &[u64], data: &[f32]) -> Result<()> {
 }
 
 /// A scene's semantics read a band of rows at a time, so that a map larger
-/// than memory can be predicted in tiles.
+/// than memory can be predicted in strips.
 pub trait SemanticRows {
     /// `(channels, width, height)` of the whole map.
     fn shape(&self) -> (usize, usize, usize);
@@ -399,7 +399,12 @@ impl NpyRows {
             _ => 12 + u64::from(u32::from_le_bytes([pre[8], pre[9], pre[10], pre[11]])),
         };
         let len = file.metadata().map_err(io(path))?.len();
-        if len != data_offset + 4 * (c * h * w) as u64 {
+        let bytes = c
+            .checked_mul(h)
+            .and_then(|n| n.checked_mul(w))
+            .and_then(|n| n.checked_mul(4))
+            .and_then(|n| (n as u64).checked_add(data_offset));
+        if bytes != Some(len) {
             return Err(bad(format!(
                 "{len} bytes do not hold a {c} x {h} x {w} float32 array"
             )));
@@ -633,6 +638,32 @@ pub(crate) mod tests {
         assert_eq!(list_scenes(dir.path()).unwrap(), ["a"]);
         // Nothing but the scene is left behind.
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn semantics_read_by_rows_equal_the_whole_array_and_bad_files_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.npy");
+        let data: Vec<f32> = (0..2 * 5 * 3).map(|i| i as f32).collect();
+        write_npy(&p, &[2, 5, 3], &data).unwrap();
+        let whole = Layers::from_vec(2, 3, 5, data).unwrap();
+        let mut rows = NpyRows::open(&p).unwrap();
+        assert_eq!(rows.shape(), (2, 3, 5));
+        assert_eq!(rows.rows(1, 4).unwrap(), whole.window(0, 1, 3, 3));
+        assert_eq!(rows.rows(0, 5).unwrap(), whole);
+        // Past the end: clamped to the map.
+        assert_eq!(rows.rows(4, 9).unwrap().height(), 1);
+        let mut mem = &whole;
+        assert_eq!(mem.rows(2, 3).unwrap(), whole.window(0, 2, 3, 1));
+        // A grid is not a [C, H, W] stack; a truncated file does not hold its shape.
+        let g = dir.path().join("g.npy");
+        write_npy(&g, &[5, 3], &[0.0; 15]).unwrap();
+        let e = NpyRows::open(&g).err().unwrap().to_string();
+        assert!(e.contains("g.npy") && e.contains("[C, H, W]"), "{e}");
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..bytes.len() - 4]).unwrap();
+        let e = NpyRows::open(&p).err().unwrap().to_string();
+        assert!(e.contains("s.npy") && e.contains("do not hold"), "{e}");
     }
 
     #[test]

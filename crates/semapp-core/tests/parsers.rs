@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use proptest::prelude::*;
-use semapp_core::dataset::{read_npy, write_npy, write_scene, Scene};
+use semapp_core::dataset::{read_npy, write_npy, write_scene, NpyRows, Scene, SemanticRows};
 use semapp_core::import::read_map_scales;
 use semapp_core::priors::read_density_csv;
 use semapp_core::semantics::{
@@ -98,6 +98,13 @@ fn valid_npy() -> Vec<u8> {
     std::fs::read(p).unwrap()
 }
 
+fn valid_semantics_npy() -> Vec<u8> {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("s.npy");
+    write_npy(&p, &[2, 2, 3], &[0.5; 12]).unwrap();
+    std::fs::read(p).unwrap()
+}
+
 fn valid_scene_toml() -> Vec<u8> {
     let dir = tempfile::tempdir().unwrap();
     write_scene(dir.path(), &common::stripes("s", 0), false).unwrap();
@@ -141,6 +148,15 @@ proptest! {
     #[test]
     fn npy(bytes in input(&valid_npy())) {
         check("grid.npy", &bytes, read_npy)?;
+    }
+
+    #[test]
+    fn npy_rows(bytes in input(&valid_semantics_npy())) {
+        check("semantics.npy", &bytes, |p| {
+            let mut rows = NpyRows::open(p)?;
+            let (_, _, h) = rows.shape();
+            rows.rows(0, h)
+        })?;
     }
 
     #[test]
