@@ -23,7 +23,7 @@ use crate::train::{at_least_one, save_png};
     after_help = "Examples:\n  semapp predict --run runs/coupa3 --data data/sdd13 --scene stanford_coupa3 --out pred/\n  \
     semapp predict --run runs/coupa3 --map plaza.png --classes sdd13 --metres-per-pixel 0.05 --out pred/\n  \
     semapp predict --run runs/coupa3 --data data/city --scene city-000 --tiled --out pred/\n\n\
-    A map of more than 4 million cells (e.g. 2000 x 2000) is predicted in strips of rows (--tiled):\n\
+    A map of more than 2^22 (4.2 million) cells, e.g. 2500 x 2500, is predicted in strips of rows (--tiled):\n\
     memory is one strip, not the map; only the .npy grids are written (score them with `semapp score`)."
 )]
 pub struct PredictArgs {
@@ -72,7 +72,7 @@ pub struct PredictArgs {
     #[arg(long)]
     pub last: bool,
     /// Predict in strips of rows streamed through the network and written
-    /// to disk as they finish (automatic above 4 million cells): bounded
+    /// to disk as they finish (automatic above 2^22 cells): bounded
     /// memory, the same values; writes the .npy grids only.
     #[arg(long)]
     pub tiled: bool,
@@ -103,7 +103,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     if let (Some(d), Some(s)) = (&args.data, &args.scene) {
         let dir = d.join(s);
         let meta = SceneMeta::read(&dir)?;
-        if args.tiled || meta.width * meta.height > TILED_ABOVE_CELLS {
+        if tiled(&args, meta.width * meta.height) {
             if args.random_crops.is_some() {
                 bail!("--random-crops places windows over the whole map: it cannot be tiled");
             }
@@ -144,7 +144,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             predictor.spec.in_channels()
         );
     }
-    if args.tiled {
+    if tiled(&args, scene.meta.width * scene.meta.height) {
         if args.random_crops.is_some() {
             bail!("--random-crops places windows over the whole map: it cannot be tiled");
         }
@@ -225,6 +225,12 @@ fn speed_mae(truth: &Grid, pred: &Grid) -> f64 {
         }
     }
     s / n.max(1) as f64
+}
+
+/// Whether a map of `cells` is predicted in strips: when asked, and for a
+/// large map unless its windows are the paper's random ones.
+fn tiled(args: &PredictArgs, cells: usize) -> bool {
+    args.tiled || (args.random_crops.is_none() && cells > TILED_ABOVE_CELLS)
 }
 
 /// Streams the map through the network in strips and writes the grids.
