@@ -6,7 +6,7 @@
 
 The results table comes from the leave-one-map-out and leave-one-scene-out
 reports of docs/results/sdd13-context/ (new recipe and baselines, and
-MAE-semapp2 with the new recipe from its mae-map/ folder) and the
+MAE-semapp2 with the new recipe from its mae-map/ and mae-scene/ folders) and the
 paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-map-out
 only); the benchmark table from bench/results/latest.json. Each goes between
 its `<!-- name:begin -->` and `<!-- name:end -->` markers. Standard library only.
@@ -90,10 +90,10 @@ def results_table():
     for m in order:
         rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(lomo, m) + cell(loso, m)) + " |")
     # Other networks with the new recipe, run leave-one-map-out on their own.
-    mae = load(CONTEXT / "mae-map/report.json")
+    mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")
     for m in methods(mae) if mae is not None else []:
         if m in NAMES and m not in order:
-            rows.append("| " + " | ".join([NAMES[m]] + cell(mae, m) + ["not run"] * 3) + " |")
+            rows.append("| " + " | ".join([NAMES[m]] + cell(mae, m) + cell(mae_scene, m)) + " |")
     if paper is not None:
         for m in methods(paper):
             if m in ("uniform", "class-prior", "log-linear"):

@@ -14,7 +14,8 @@ With --seeds: per map (leave-one-map-out, or leave-one-scene-out with
 --seeds scene), KL of the network trained from
 seeds 0, 1 and 2, their spread, the 3-seed ensemble with and without
 test-time symmetries and tapered stitching, and the class prior.
-With --versus FOLDER METHOD: per map (leave-one-map-out), METHOD of that
+With --versus FOLDER METHOD: per map (leave-one-scene-out for a FOLDER
+ending in "scene", else leave-one-map-out), METHOD of that
 folder's report beside semapp2 and the baselines, with exact Wilcoxon p.
 Standard library only.
 """
@@ -119,7 +120,7 @@ def other_network(root, folder, method):
     """Per map: `method` of `folder` against semapp2 (seed 0, the 3-seed
     ensemble) and the baselines of the same folds, with exact Wilcoxon p."""
     theirs = load(root / folder)
-    ours = load(root / "map")
+    ours = load(root / ("scene" if folder.endswith("scene") else "map"))
     kl = {}
     for rep in (theirs, ours):
         for r in rep["per_map"]:
