@@ -386,7 +386,13 @@ pub fn pad_to(layers: &Layers, size: usize) -> Layers {
     if w >= size && h >= size {
         return layers.clone();
     }
-    let (pw, ph) = (w.max(size), h.max(size));
+    pad_to_shape(layers, w.max(size), h.max(size))
+}
+
+/// `layers` in the top-left corner of `pw x ph` cells (at least its own
+/// size), the rest empty.
+pub(crate) fn pad_to_shape(layers: &Layers, pw: usize, ph: usize) -> Layers {
+    let (w, h) = (layers.width(), layers.height());
     let mut out = Layers::zeros(layers.channels(), pw, ph);
     for c in 0..layers.channels() {
         let src = layers.channel(c);

@@ -275,23 +275,7 @@ impl Scene {
         })?;
         let mut grids: [Option<Grid>; 4] = Default::default();
         for (slot, name) in grids.iter_mut().zip(GRIDS) {
-            let p = dir.join(format!("{name}.npy"));
-            if !p.exists() {
-                continue;
-            }
-            let (shape, data) = read_npy(&p)?;
-            let [h, w] = shape[..] else {
-                return Err(DatasetError::Array {
-                    path: p,
-                    message: format!("expected shape [H, W], got {shape:?}"),
-                });
-            };
-            *slot = Some(
-                Grid::from_vec(w, h, data).ok_or_else(|| DatasetError::Array {
-                    path: p.clone(),
-                    message: "data length does not match its shape".into(),
-                })?,
-            );
+            *slot = read_grid(dir, name)?;
         }
         let ref_path = dir.join("reference.png");
         let reference = if ref_path.exists() {
@@ -319,6 +303,27 @@ impl Scene {
         scene.validate()?;
         Ok(scene)
     }
+}
+
+/// A scene directory's `<name>.npy` grid (`[H, W]`), or `None` if it has none.
+pub fn read_grid(dir: &Path, name: &str) -> Result<Option<Grid>> {
+    let p = dir.join(format!("{name}.npy"));
+    if !p.exists() {
+        return Ok(None);
+    }
+    let (shape, data) = read_npy(&p)?;
+    let [h, w] = shape[..] else {
+        return Err(DatasetError::Array {
+            path: p,
+            message: format!("expected shape [H, W], got {shape:?}"),
+        });
+    };
+    Grid::from_vec(w, h, data)
+        .map(Some)
+        .ok_or_else(|| DatasetError::Array {
+            path: p,
+            message: "data length does not match its shape".into(),
+        })
 }
 
 /// Writes a little-endian f32 C-order `.npy` atomically (temporary file in

@@ -91,6 +91,9 @@ pub struct PredictArgs {
 const TILED_ABOVE_CELLS: usize = 1 << 22;
 
 pub fn predict(args: PredictArgs) -> Result<()> {
+    if args.tiled && args.random_crops.is_some() {
+        bail!("--random-crops places windows over the whole map: it cannot be tiled");
+    }
     let device = crate::device()?;
     let predictor = Predictor::load(&args.run, args.last, device)?.with_stitching(Stitching {
         symmetries: if args.tta {
@@ -104,9 +107,6 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         let dir = d.join(s);
         let meta = SceneMeta::read(&dir)?;
         if tiled(&args, meta.width * meta.height) {
-            if args.random_crops.is_some() {
-                bail!("--random-crops places windows over the whole map: it cannot be tiled");
-            }
             let mut rows = NpyRows::open(&dir.join("semantics.npy"))?;
             return predict_tiled(&args, &predictor, &meta.name, meta.cell_m, &mut rows);
         }
@@ -145,9 +145,6 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         );
     }
     if tiled(&args, scene.meta.width * scene.meta.height) {
-        if args.random_crops.is_some() {
-            bail!("--random-crops places windows over the whole map: it cannot be tiled");
-        }
         let mut rows = &scene.semantics;
         return predict_tiled(
             &args,

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use semapp_core::dataset::{read_npy, Scene, SceneMeta, Target};
+use semapp_core::dataset::{read_grid, read_npy, Scene, SceneMeta, Target};
 use semapp_core::eval::uniform_walkable_prior;
 use semapp_core::grid::Grid;
 use semapp_core::metrics::{score, GroundDistance};
@@ -46,26 +46,20 @@ pub fn run(args: ScoreArgs) -> Result<()> {
     let (meta, truth, scene) = match &args.prediction {
         Some(_) => {
             let meta = SceneMeta::read(&dir)?;
-            let path = dir.join(format!("{}.npy", args.target.name()));
-            if !path.exists() {
+            let truth = read_grid(&dir, args.target.name())?.with_context(|| {
+                format!("scene {} has no {} ground truth", args.scene, args.target)
+            })?;
+            if (truth.width(), truth.height()) != (meta.width, meta.height) {
                 bail!(
-                    "scene {} has no {} ground truth ({} not found)",
+                    "scene {}: its {} grid is {} x {}, not the scene's {} x {}",
                     args.scene,
                     args.target,
-                    path.display()
+                    truth.width(),
+                    truth.height(),
+                    meta.width,
+                    meta.height
                 );
             }
-            let (shape, data) = read_npy(&path)?;
-            let truth = Grid::from_vec(meta.width, meta.height, data)
-                .filter(|_| shape == [meta.height, meta.width])
-                .with_context(|| {
-                    format!(
-                        "{}: shape {shape:?}, not the scene's [{}, {}]",
-                        path.display(),
-                        meta.height,
-                        meta.width
-                    )
-                })?;
             (meta, truth, None)
         }
         None => {

@@ -47,21 +47,48 @@ impl NetworkPrior {
             log_partition: 0.0,
         };
         if let NetworkPrior::LogLinear(ll) = self {
-            // Online log-sum-exp: the running maximum rescales the sum.
-            let (mut max, mut sum) = (f64::NEG_INFINITY, 0f64);
+            let mut lse = LogSumExp::default();
             for r0 in (0..h).step_by(PASS_ROWS) {
-                for z in banded.linear(ll, rows, r0, (r0 + PASS_ROWS).min(h))? {
-                    if z > max {
-                        sum = sum * (max - z).exp() + 1.0;
-                        max = z;
-                    } else {
-                        sum += (z - max).exp();
-                    }
-                }
+                banded
+                    .linear(ll, rows, r0, (r0 + PASS_ROWS).min(h))?
+                    .into_iter()
+                    .for_each(|z| lse.add(z));
             }
-            banded.log_partition = max + sum.ln();
+            banded.log_partition = lse.value();
         }
         Ok(banded)
+    }
+}
+
+/// `ln Σ exp(z)` of values seen one at a time: the running maximum
+/// rescales the sum, so nothing overflows and nothing is kept.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct LogSumExp {
+    pub(crate) max: f64,
+    pub(crate) sum: f64,
+}
+
+impl Default for LogSumExp {
+    fn default() -> Self {
+        Self {
+            max: f64::NEG_INFINITY,
+            sum: 0.0,
+        }
+    }
+}
+
+impl LogSumExp {
+    pub(crate) fn add(&mut self, z: f64) {
+        if z > self.max {
+            self.sum = self.sum * (self.max - z).exp() + 1.0;
+            self.max = z;
+        } else {
+            self.sum += (z - self.max).exp();
+        }
+    }
+
+    pub(crate) fn value(&self) -> f64 {
+        self.max + self.sum.ln()
     }
 }
 

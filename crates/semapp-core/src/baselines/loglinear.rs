@@ -98,17 +98,11 @@ pub fn features(semantics: &Layers, cell_m: f64, radii_m: &[f64]) -> (Vec<f32>, 
         // Summed-area table of this channel: O(1) box means.
         fill_summed_area(plane, w, h, &mut sat);
         for (ri, &rm) in radii_m.iter().enumerate() {
-            let rad = ((rm / cell_m).round() as usize).max(1);
+            let rad = radius_cells(rm, cell_m);
             let f = c + ri * c + ch;
             for r in 0..h {
-                let (r0, r1) = (r.saturating_sub(rad), (r + rad + 1).min(h));
                 for k in 0..w {
-                    let (k0, k1) = (k.saturating_sub(rad), (k + rad + 1).min(w));
-                    let s =
-                        sat[r1 * (w + 1) + k1] - sat[r0 * (w + 1) + k1] - sat[r1 * (w + 1) + k0]
-                            + sat[r0 * (w + 1) + k0];
-                    // The mean over the part of the square inside the map.
-                    x[(r * w + k) * nf + f] = (s / ((r1 - r0) * (k1 - k0)) as f64) as f32;
+                    x[(r * w + k) * nf + f] = box_mean(&sat, w, h, r, k, rad);
                 }
             }
         }
@@ -126,6 +120,21 @@ fn fill_summed_area(plane: &[f32], w: usize, h: usize, sat: &mut [f64]) {
             sat[(r + 1) * (w + 1) + k + 1] = sat[r * (w + 1) + k + 1] + row;
         }
     }
+}
+
+/// The mean over the part of the square of radius `rad` around cell
+/// (`r`, `k`) that lies inside the `w x h` plane of summed-area table `sat`.
+fn box_mean(sat: &[f64], w: usize, h: usize, r: usize, k: usize, rad: usize) -> f32 {
+    let (r0, r1) = (r.saturating_sub(rad), (r + rad + 1).min(h));
+    let (k0, k1) = (k.saturating_sub(rad), (k + rad + 1).min(w));
+    let s = sat[r1 * (w + 1) + k1] - sat[r0 * (w + 1) + k1] - sat[r1 * (w + 1) + k0]
+        + sat[r0 * (w + 1) + k0];
+    (s / ((r1 - r0) * (k1 - k0)) as f64) as f32
+}
+
+/// A box radius in whole cells (at least one).
+fn radius_cells(radius_m: f64, cell_m: f64) -> usize {
+    ((radius_m / cell_m).round() as usize).max(1)
 }
 
 /// One training map: standardised features and its target.
@@ -303,7 +312,7 @@ impl LogLinear {
         self.config
             .radii_m
             .iter()
-            .map(|&rm| ((rm / cell_m).round() as usize).max(1))
+            .map(|&rm| radius_cells(rm, cell_m))
             .max()
             .unwrap_or(0)
     }
@@ -326,7 +335,7 @@ impl LogLinear {
             .config
             .radii_m
             .iter()
-            .map(|&rm| ((rm / cell_m).round() as usize).max(1))
+            .map(|&rm| radius_cells(rm, cell_m))
             .collect();
         let sats: Vec<Vec<f64>> = (0..c)
             .map(|ch| {
@@ -349,14 +358,8 @@ impl LogLinear {
                     term(ch, band.channel(ch)[r * w + k]);
                 }
                 for (ri, &rad) in rads.iter().enumerate() {
-                    let (r0, r1) = (r.saturating_sub(rad), (r + rad + 1).min(h));
-                    let (k0, k1) = (k.saturating_sub(rad), (k + rad + 1).min(w));
                     for (ch, sat) in sats.iter().enumerate() {
-                        let s = sat[r1 * (w + 1) + k1]
-                            - sat[r0 * (w + 1) + k1]
-                            - sat[r1 * (w + 1) + k0]
-                            + sat[r0 * (w + 1) + k0];
-                        term(c + ri * c + ch, (s / ((r1 - r0) * (k1 - k0)) as f64) as f32);
+                        term(c + ri * c + ch, box_mean(sat, w, h, r, k, rad));
                     }
                 }
                 z.push(self.intercept + acc);

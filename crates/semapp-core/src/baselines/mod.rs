@@ -10,6 +10,7 @@ pub use loglinear::{LogLinear, LogLinearConfig};
 mod banded;
 
 pub use banded::BandedPrior;
+pub(crate) use banded::LogSumExp;
 
 use crate::dataset::{Scene, Target};
 use crate::grid::{Grid, Layers};

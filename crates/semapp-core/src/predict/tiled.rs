@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 use npyz::WriterBuilder;
 
 use super::{PredictError, Predictor, Result};
-use crate::baselines::BandedPrior;
-use crate::crops::{sliding_windows, taper_weights, CropWindow, Symmetry};
+use crate::baselines::{BandedPrior, LogSumExp};
+use crate::crops::{pad_to_shape, sliding_windows, taper_weights, CropWindow, Symmetry};
 use crate::dataset::{SemanticRows, Target};
 use crate::grid::Layers;
 use crate::io::at;
@@ -46,7 +46,7 @@ pub struct TiledSummary {
 #[derive(Debug, Clone, Copy)]
 enum Finish {
     /// `exp(v - log-partition)`: a softmax over the whole map.
-    Softmax { max: f64, sum: f64 },
+    Softmax(LogSumExp),
     /// `v / Σ v`.
     Normalise { sum: f64 },
     /// As they are (speed, m/s).
@@ -56,14 +56,7 @@ enum Finish {
 impl Finish {
     fn add(&mut self, v: f64) {
         match self {
-            Finish::Softmax { max, sum } => {
-                if v > *max {
-                    *sum = *sum * (*max - v).exp() + 1.0;
-                    *max = v;
-                } else {
-                    *sum += (v - *max).exp();
-                }
-            }
+            Finish::Softmax(lse) => lse.add(v),
             Finish::Normalise { sum } => *sum += v,
             Finish::Copy => {}
         }
@@ -76,7 +69,7 @@ impl Finish {
             _ => 1.0,
         };
         move |v| match this {
-            Finish::Softmax { max, sum } => ((v - max).exp() / sum) as f32,
+            Finish::Softmax(lse) => ((v - lse.max).exp() / lse.sum) as f32,
             Finish::Normalise { .. } => v as f32 * inv,
             Finish::Copy => v as f32,
         }
@@ -206,10 +199,7 @@ impl Predictor {
             .iter()
             .map(|&t| match (t, self.objective) {
                 (Target::Speed, _) => Finish::Copy,
-                (_, Objective::Poisson { .. }) => Finish::Softmax {
-                    max: f64::NEG_INFINITY,
-                    sum: 0.0,
-                },
+                (_, Objective::Poisson { .. }) => Finish::Softmax(LogSumExp::default()),
                 _ => Finish::Normalise { sum: 0.0 },
             })
             .collect();
@@ -313,17 +303,10 @@ impl Predictor {
 /// Map rows `r0..r1` padded with empty cells to `width` columns and past
 /// the map's last row (as [`crate::crops::pad_to`] pads a small map).
 fn padded_rows(rows: &mut dyn SemanticRows, r0: usize, r1: usize, width: usize) -> Result<Layers> {
-    let (c, w, h) = rows.shape();
+    let (_, _, h) = rows.shape();
     let band = rows.rows(r0.min(h), r1.min(h))?;
     if band.width() == width && band.height() == r1 - r0 {
         return Ok(band);
     }
-    let mut out = Layers::zeros(c, width, r1 - r0);
-    for ch in 0..c {
-        let (src, dst) = (band.channel(ch), out.channel_mut(ch));
-        for r in 0..band.height() {
-            dst[r * width..r * width + w].copy_from_slice(&src[r * w..(r + 1) * w]);
-        }
-    }
-    Ok(out)
+    Ok(pad_to_shape(&band, width, r1 - r0))
 }
