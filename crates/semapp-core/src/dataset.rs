@@ -167,12 +167,7 @@ fn valid_name(name: &str) -> bool {
 impl Scene {
     /// The ground-truth grids by file stem, present or not.
     pub fn grids(&self) -> [(&'static str, Option<&Grid>); 4] {
-        [
-            (GRIDS[0], self.occupancy.as_ref()),
-            (GRIDS[1], self.dwell.as_ref()),
-            (GRIDS[2], self.stops.as_ref()),
-            (GRIDS[3], self.speed.as_ref()),
-        ]
+        named_grids([&self.occupancy, &self.dwell, &self.stops, &self.speed])
     }
 
     /// The ground-truth grid of `target`, when known.
@@ -209,53 +204,20 @@ impl Scene {
                 m.width
             )));
         }
-        for (name, g) in self.grids() {
-            if let Some(g) = g {
-                if (g.width(), g.height()) != (m.width, m.height) {
-                    return Err(bad(format!(
-                        "{name} is {}x{} but the scene is {}x{}",
-                        g.width(),
-                        g.height(),
-                        m.width,
-                        m.height
-                    )));
-                }
-            }
-        }
-        Ok(())
+        check_grids(m, self.grids())
     }
 
     /// Writes the scene into `dir` (which must not exist yet).
     fn write_into(&self, dir: &Path) -> Result<()> {
         self.validate()?;
         std::fs::create_dir_all(dir).map_err(io(dir))?;
-        let meta_path = dir.join("scene.toml");
-        let text = toml::to_string_pretty(&self.meta).map_err(|e| DatasetError::Meta {
-            path: meta_path.clone(),
-            message: e.to_string(),
-        })?;
-        std::fs::write(&meta_path, text).map_err(io(&meta_path))?;
         let s = &self.semantics;
         write_npy(
             &dir.join("semantics.npy"),
             &[s.channels() as u64, s.height() as u64, s.width() as u64],
             s.data(),
         )?;
-        for (name, g) in self.grids() {
-            if let Some(g) = g {
-                write_npy(
-                    &dir.join(format!("{name}.npy")),
-                    &[g.height() as u64, g.width() as u64],
-                    g.data(),
-                )?;
-            }
-        }
-        if let Some(img) = &self.reference {
-            let p = dir.join("reference.png");
-            img.save(&p)
-                .map_err(|source| DatasetError::Image { path: p, source })?;
-        }
-        Ok(())
+        write_scene_files(dir, &self.meta, self.grids(), self.reference.as_ref())
     }
 
     /// Reads a scene directory.
@@ -303,6 +265,68 @@ impl Scene {
         scene.validate()?;
         Ok(scene)
     }
+}
+
+fn named_grids(grids: [&Option<Grid>; 4]) -> [(&'static str, Option<&Grid>); 4] {
+    let [a, b, c, d] = grids;
+    [
+        (GRIDS[0], a.as_ref()),
+        (GRIDS[1], b.as_ref()),
+        (GRIDS[2], c.as_ref()),
+        (GRIDS[3], d.as_ref()),
+    ]
+}
+
+/// Every ground-truth grid has the scene's declared size.
+fn check_grids(m: &SceneMeta, grids: [(&str, Option<&Grid>); 4]) -> Result<()> {
+    for (name, g) in grids {
+        if let Some(g) = g {
+            if (g.width(), g.height()) != (m.width, m.height) {
+                return Err(DatasetError::Inconsistent {
+                    name: m.name.clone(),
+                    message: format!(
+                        "{name} is {}x{} but the scene is {}x{}",
+                        g.width(),
+                        g.height(),
+                        m.width,
+                        m.height
+                    ),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A scene directory's files but its semantics: `scene.toml`, the
+/// ground-truth grids and the reference picture.
+fn write_scene_files(
+    dir: &Path,
+    meta: &SceneMeta,
+    grids: [(&str, Option<&Grid>); 4],
+    reference: Option<&image::RgbImage>,
+) -> Result<()> {
+    let meta_path = dir.join("scene.toml");
+    let text = toml::to_string_pretty(meta).map_err(|e| DatasetError::Meta {
+        path: meta_path.clone(),
+        message: e.to_string(),
+    })?;
+    std::fs::write(&meta_path, text).map_err(io(&meta_path))?;
+    for (name, g) in grids {
+        if let Some(g) = g {
+            write_npy(
+                &dir.join(format!("{name}.npy")),
+                &[g.height() as u64, g.width() as u64],
+                g.data(),
+            )?;
+        }
+    }
+    if let Some(img) = reference {
+        let p = dir.join("reference.png");
+        img.save(&p)
+            .map_err(|source| DatasetError::Image { path: p, source })?;
+    }
+    Ok(())
 }
 
 /// A scene directory's `<name>.npy` grid (`[H, W]`), or `None` if it has none.
@@ -487,6 +511,166 @@ pub fn read_npy(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     Ok((shape, data))
 }
 
+/// Everything of a scene but its semantics: what an importer that writes
+/// the semantics band by band ([`DatasetWriter::add_streamed`]) hands over
+/// after them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneParts {
+    pub meta: SceneMeta,
+    pub occupancy: Option<Grid>,
+    pub dwell: Option<Grid>,
+    pub stops: Option<Grid>,
+    pub speed: Option<Grid>,
+    pub reference: Option<image::RgbImage>,
+}
+
+impl SceneParts {
+    pub fn with_semantics(self, semantics: Layers) -> Scene {
+        Scene {
+            meta: self.meta,
+            semantics,
+            occupancy: self.occupancy,
+            dwell: self.dwell,
+            stops: self.stops,
+            speed: self.speed,
+            reference: self.reference,
+        }
+    }
+}
+
+/// Where a map's semantics go as they are made, a band of rows at a time,
+/// top to bottom.
+pub trait LayersSink {
+    /// The whole map's shape, before the first band.
+    fn begin(&mut self, channels: usize, width: usize, height: usize) -> Result<()>;
+    /// Every channel of rows `first_row..first_row + band.height()`.
+    fn rows(&mut self, first_row: usize, band: &Layers) -> Result<()>;
+}
+
+/// Collects the bands into one [`Layers`] in memory.
+#[derive(Debug, Default)]
+pub struct LayersInMemory(pub Option<Layers>);
+
+impl LayersSink for LayersInMemory {
+    fn begin(&mut self, channels: usize, width: usize, height: usize) -> Result<()> {
+        self.0 = Some(Layers::zeros(channels, width, height));
+        Ok(())
+    }
+
+    fn rows(&mut self, first_row: usize, band: &Layers) -> Result<()> {
+        let Some(out) = self.0.as_mut() else {
+            return Ok(());
+        };
+        let w = out.width();
+        for c in 0..band.channels().min(out.channels()) {
+            let src = band.channel(c);
+            out.channel_mut(c)[first_row * w..first_row * w + src.len()].copy_from_slice(src);
+        }
+        Ok(())
+    }
+}
+
+/// Writes a `[C, H, W]` f32 `.npy` a band of rows at a time (the bytes
+/// [`write_npy`] writes for the whole array), so a map's semantics are
+/// never whole in memory. [`LayersNpyWriter::finish`] checks that every row
+/// was written.
+pub struct LayersNpyWriter {
+    path: PathBuf,
+    file: Option<File>,
+    shape: (usize, usize, usize),
+    header_len: u64,
+    rows_done: usize,
+}
+
+impl LayersNpyWriter {
+    /// A writer for `path`; the file is made by [`LayersSink::begin`].
+    pub fn new(path: &Path) -> Self {
+        Self {
+            path: path.to_owned(),
+            file: None,
+            shape: (0, 0, 0),
+            header_len: 0,
+            rows_done: 0,
+        }
+    }
+
+    /// Checks that every row was written (the file is unbuffered: each band
+    /// is in it when [`LayersSink::rows`] returns).
+    pub fn finish(self) -> Result<()> {
+        let (_, _, h) = self.shape;
+        if self.file.is_none() {
+            return Err(self.array_error("no rows were written".into()));
+        }
+        if self.rows_done != h {
+            return Err(self.array_error(format!("{} of {h} rows were written", self.rows_done)));
+        }
+        Ok(())
+    }
+
+    fn array_error(&self, message: String) -> DatasetError {
+        DatasetError::Array {
+            path: self.path.clone(),
+            message,
+        }
+    }
+}
+
+impl LayersSink for LayersNpyWriter {
+    fn begin(&mut self, channels: usize, width: usize, height: usize) -> Result<()> {
+        let shape = [channels as u64, height as u64, width as u64];
+        let mut header = Vec::new();
+        // npyz's own header for this shape: the file is then write_npy's.
+        drop(
+            npyz::WriteOptions::<f32>::new()
+                .default_dtype()
+                .shape(&shape)
+                .writer(&mut header)
+                .begin_nd()
+                .map_err(io(&self.path))?,
+        );
+        let mut file = File::create(&self.path).map_err(io(&self.path))?;
+        std::io::Write::write_all(&mut file, &header).map_err(io(&self.path))?;
+        let bytes = (channels * width * height) as u64 * 4;
+        file.set_len(header.len() as u64 + bytes)
+            .map_err(io(&self.path))?;
+        self.file = Some(file);
+        self.shape = (channels, width, height);
+        self.header_len = header.len() as u64;
+        self.rows_done = 0;
+        Ok(())
+    }
+
+    fn rows(&mut self, first_row: usize, band: &Layers) -> Result<()> {
+        use std::io::{Seek, SeekFrom, Write};
+        let (c, w, h) = self.shape;
+        if (band.channels(), band.width()) != (c, w)
+            || first_row != self.rows_done
+            || first_row + band.height() > h
+        {
+            return Err(self.array_error(format!(
+                "band of [{}, {}, {}] at row {first_row} does not continue [{c}, {h}, {w}] after row {}",
+                band.channels(),
+                band.height(),
+                band.width(),
+                self.rows_done
+            )));
+        }
+        let Some(file) = self.file.as_mut() else {
+            return Err(self.array_error("rows before the shape".into()));
+        };
+        let mut bytes = Vec::with_capacity(band.height() * w * 4);
+        for ch in 0..c {
+            bytes.clear();
+            bytes.extend(band.channel(ch).iter().flat_map(|v| v.to_le_bytes()));
+            let offset = self.header_len + ((ch * h + first_row) * w) as u64 * 4;
+            file.seek(SeekFrom::Start(offset)).map_err(io(&self.path))?;
+            file.write_all(&bytes).map_err(io(&self.path))?;
+        }
+        self.rows_done += band.height();
+        Ok(())
+    }
+}
+
 /// Lists the scenes of a dataset directory (sub-directories with a
 /// `scene.toml`), sorted by name.
 pub fn list_scenes(dataset: &Path) -> Result<Vec<String>> {
@@ -558,6 +742,51 @@ impl DatasetWriter {
         scene.write_into(&dir)?;
         self.names.push(name.clone());
         Ok(())
+    }
+
+    /// Stages one scene whose semantics are written as they are made:
+    /// `make(sink)` writes them band by band into the staged
+    /// `semantics.npy` and returns the scene's other parts, which are checked
+    /// against them and written beside. Memory is one band, not the map.
+    pub fn add_streamed<E: From<DatasetError>>(
+        &mut self,
+        name: &str,
+        make: impl FnOnce(&mut dyn LayersSink) -> std::result::Result<SceneParts, E>,
+    ) -> std::result::Result<SceneParts, E> {
+        if self.names.iter().any(|n| n == name) {
+            return Err(DatasetError::Duplicate(name.to_owned()).into());
+        }
+        if !valid_name(name) {
+            return Err(DatasetError::BadName(name.to_owned()).into());
+        }
+        let staging = self.staging.as_ref().map(|s| s.path().to_owned());
+        let dir = staging.unwrap_or_default().join(name);
+        std::fs::create_dir_all(&dir).map_err(|e| DatasetError::from(io(&dir)(e)))?;
+        let mut sink = LayersNpyWriter::new(&dir.join("semantics.npy"));
+        let parts = make(&mut sink)?;
+        let shape = sink.shape;
+        sink.finish()?;
+        let m = &parts.meta;
+        if m.name != name || shape != (m.class_set.len(), m.width, m.height) {
+            return Err(DatasetError::Inconsistent {
+                name: m.name.clone(),
+                message: format!(
+                    "semantics written as [{}, {}, {}] for scene \"{name}\", declared [{}, {}, {}]",
+                    shape.0,
+                    shape.2,
+                    shape.1,
+                    m.class_set.len(),
+                    m.height,
+                    m.width
+                ),
+            }
+            .into());
+        }
+        let grids = named_grids([&parts.occupancy, &parts.dwell, &parts.stops, &parts.speed]);
+        check_grids(m, grids)?;
+        write_scene_files(&dir, m, grids, parts.reference.as_ref())?;
+        self.names.push(name.to_owned());
+        Ok(parts)
     }
 
     /// Moves every staged scene into the dataset. Scenes of the same name are
@@ -669,6 +898,43 @@ pub(crate) mod tests {
         std::fs::write(&p, &bytes[..bytes.len() - 4]).unwrap();
         let e = NpyRows::open(&p).err().unwrap().to_string();
         assert!(e.contains("s.npy") && e.contains("do not hold"), "{e}");
+    }
+
+    #[test]
+    fn semantics_written_by_bands_are_write_npy_bytes_and_bad_bands_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let whole = Layers::from_vec(3, 4, 7, (0..84).map(|i| i as f32 * 0.5).collect()).unwrap();
+        let a = dir.path().join("a.npy");
+        write_npy(&a, &[3, 7, 4], whole.data()).unwrap();
+        let b = dir.path().join("b.npy");
+        let mut w = LayersNpyWriter::new(&b);
+        w.begin(3, 4, 7).unwrap();
+        for (r0, r1) in [(0, 2), (2, 3), (3, 7)] {
+            w.rows(r0, &whole.window(0, r0, 4, r1 - r0)).unwrap();
+        }
+        w.finish().unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        let mut mem = LayersInMemory::default();
+        mem.begin(3, 4, 7).unwrap();
+        mem.rows(0, &whole.window(0, 0, 4, 5)).unwrap();
+        mem.rows(5, &whole.window(0, 5, 4, 2)).unwrap();
+        assert_eq!(mem.0.as_ref(), Some(&whole));
+        // Out of order, the wrong width, or rows missing at the end: named errors.
+        let mut w = LayersNpyWriter::new(&b);
+        w.begin(3, 4, 7).unwrap();
+        let e = w
+            .rows(2, &whole.window(0, 2, 4, 1))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("b.npy") && e.contains("at row 2"), "{e}");
+        let e = w
+            .rows(0, &whole.window(0, 0, 3, 1))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("does not continue"), "{e}");
+        w.rows(0, &whole.window(0, 0, 4, 6)).unwrap();
+        let e = w.finish().unwrap_err().to_string();
+        assert!(e.contains("6 of 7 rows"), "{e}");
     }
 
     #[test]

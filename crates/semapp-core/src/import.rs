@@ -6,16 +6,16 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use crate::dataset::{Provenance, Scene, SceneMeta};
-use crate::grid::cells_that_fit;
+use crate::dataset::{LayersInMemory, LayersSink, Provenance, Scene, SceneMeta, SceneParts};
+use crate::grid::{cells_that_fit, Layers};
 use crate::io::at as io;
-use crate::priors::{build_priors, AuthorsGrids, GridSpec, PriorOptions};
+use crate::priors::{build_priors, AuthorsGrids, GridSpec, PriorOptions, Priors, PriorsBuilder};
 use crate::semantics::{
     load_colour_map, load_index_map, ClassSet, ColourTolerance, LabelMap, SemanticsError,
     SHADED_AREA,
 };
 use crate::tracks::{
-    read_sdd_annotations, read_track_csv, SddOptions, SddScales, TrackSet, TracksError,
+    read_tracks, stream_tracks, SddOptions, SddScales, Streamed, TrackFormat, TrackSet, TracksError,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -28,6 +28,8 @@ pub enum ImportError {
     Priors(#[from] crate::priors::PriorsError),
     #[error(transparent)]
     Io(#[from] crate::io::IoError),
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
     #[error("{path}:{line}: {message}")]
     Syntax {
         path: PathBuf,
@@ -388,13 +390,6 @@ pub fn import_sdd(
             let mpp = scales.get(scene, video)?;
             let vdir = sdd_dir.join(scene).join(video);
             let ann = vdir.join("annotations.txt");
-            let tracks = read_sdd_annotations(
-                &ann,
-                &SddOptions {
-                    labels: labels.to_vec(),
-                    ..SddOptions::pedestrians(mpp)
-                },
-            )?;
             let pm = load_index_map(&mask, &set)?;
             let semantics = pm.rasterize(&set, mpp, opts.cell_m)?;
             let spec = GridSpec {
@@ -402,7 +397,11 @@ pub fn import_sdd(
                 height: cells_that_fit(pm.height as usize, mpp, opts.cell_m),
                 cell_m: opts.cell_m,
             };
-            let priors = build_priors(&tracks, &spec, &opts.priors);
+            let format = TrackFormat::Sdd(SddOptions {
+                labels: labels.to_vec(),
+                ..SddOptions::pedestrians(mpp)
+            });
+            let priors = priors_from_file(&ann, &format, &spec, &opts.priors)?;
             let ref_path = vdir.join("reference.jpg");
             let px = reference_px(opts.reference_px_per_cell, &spec);
             let reference = if px > 0 && ref_path.is_file() {
@@ -460,27 +459,52 @@ pub enum TrackSource {
 }
 
 impl TrackSource {
+    /// All tracks in memory, rows in any order.
     pub fn read(&self) -> Result<TrackSet> {
-        Ok(match self {
-            TrackSource::Csv(p) => read_track_csv(p)?,
+        Ok(read_tracks(self.path(), &self.format())?)
+    }
+
+    /// The ground truth on `spec`, the file streamed a track at a time.
+    pub fn build_priors(&self, spec: &GridSpec, opts: &PriorOptions) -> Result<Priors> {
+        priors_from_file(self.path(), &self.format(), spec, opts)
+    }
+
+    fn format(&self) -> TrackFormat {
+        match self {
+            TrackSource::Csv(_) => TrackFormat::Csv,
             TrackSource::Sdd {
-                path,
                 metres_per_pixel,
                 labels,
-            } => read_sdd_annotations(
-                path,
-                &SddOptions {
-                    labels: labels.clone(),
-                    ..SddOptions::pedestrians(*metres_per_pixel)
-                },
-            )?,
-        })
+                ..
+            } => TrackFormat::Sdd(SddOptions {
+                labels: labels.clone(),
+                ..SddOptions::pedestrians(*metres_per_pixel)
+            }),
+        }
     }
 
     fn path(&self) -> &Path {
         match self {
             TrackSource::Csv(p) => p,
             TrackSource::Sdd { path, .. } => path,
+        }
+    }
+}
+
+/// Ground truth from a trajectory file, streamed a track at a time when its
+/// rows are grouped by track (SDD's are), else read whole.
+fn priors_from_file(
+    path: &Path,
+    format: &TrackFormat,
+    spec: &GridSpec,
+    opts: &PriorOptions,
+) -> Result<Priors> {
+    let mut builder = PriorsBuilder::new(spec, opts);
+    match stream_tracks(path, format, |track| builder.add(&track))? {
+        Streamed::Tracks(_) => Ok(builder.finish()),
+        Streamed::Ungrouped { .. } => {
+            drop(builder);
+            Ok(build_priors(&read_tracks(path, format)?, spec, opts))
         }
     }
 }
@@ -500,6 +524,27 @@ pub struct MapSource {
 
 /// Imports one bare map; ground truth is built when tracks are given.
 pub fn import_map(src: &MapSource, opts: &ImportOptions) -> Result<Scene> {
+    let mut semantics = LayersInMemory::default();
+    let parts = import_map_streamed(src, opts, &mut semantics)?;
+    let (c, w, h) = (
+        parts.meta.class_set.len(),
+        parts.meta.width,
+        parts.meta.height,
+    );
+    Ok(parts.with_semantics(semantics.0.unwrap_or_else(|| Layers::zeros(c, w, h))))
+}
+
+/// [`import_map`] with the semantics handed to `sink` a band of rows at a
+/// time as they are rasterised ([`DatasetWriter::add_streamed`] writes them
+/// to disk): memory is the decoded map image, one band and the ground-truth
+/// grids, never the map's class fractions.
+///
+/// [`DatasetWriter::add_streamed`]: crate::dataset::DatasetWriter::add_streamed
+pub fn import_map_streamed(
+    src: &MapSource,
+    opts: &ImportOptions,
+    sink: &mut dyn LayersSink,
+) -> Result<SceneParts> {
     let set = &src.class_set;
     let mut pm = match set.encoding {
         crate::semantics::MapEncoding::Colour => load_colour_map(&src.map, set, opts.tolerance)?,
@@ -510,16 +555,21 @@ pub fn import_map(src: &MapSource, opts: &ImportOptions) -> Result<Scene> {
         pm.add_overlay(set, SHADED_AREA, shades)?;
         files.push(shades.display().to_string());
     }
-    let semantics = pm.rasterize(set, src.metres_per_pixel, opts.cell_m)?;
+    let (width, height) = pm.raster_size(src.metres_per_pixel, opts.cell_m)?;
+    sink.begin(set.len(), width, height)?;
+    pm.rasterize_bands::<ImportError>(set, src.metres_per_pixel, opts.cell_m, |row, band| {
+        Ok(sink.rows(row, band)?)
+    })?;
+    drop(pm);
     let spec = GridSpec {
-        width: semantics.width(),
-        height: semantics.height(),
+        width,
+        height,
         cell_m: opts.cell_m,
     };
     let priors = match &src.tracks {
         Some(t) => {
             files.push(t.path().display().to_string());
-            Some(build_priors(&t.read()?, &spec, &opts.priors))
+            Some(t.build_priors(&spec, &opts.priors)?)
         }
         None => None,
     };
@@ -545,7 +595,7 @@ pub fn import_map(src: &MapSource, opts: &ImportOptions) -> Result<Scene> {
         ),
         None => (None, None, None, None),
     };
-    Ok(Scene {
+    Ok(SceneParts {
         meta: SceneMeta {
             name: src.name.clone(),
             cell_m: opts.cell_m,
@@ -560,7 +610,6 @@ pub fn import_map(src: &MapSource, opts: &ImportOptions) -> Result<Scene> {
                 notes: String::new(),
             },
         },
-        semantics,
         occupancy,
         dwell,
         stops,
@@ -586,5 +635,47 @@ mod tests {
         assert_eq!(reference_px(4, &spec(2000)), 2);
         // 5000² cells: even one pixel per cell is over the cap.
         assert_eq!(reference_px(4, &spec(5000)), 0);
+    }
+
+    /// Streamed ground truth equals the ground truth of the whole track set,
+    /// and an ungrouped file (rows of two tracks interleaved) gives the same
+    /// grids through the fallback.
+    #[test]
+    fn streamed_ground_truth_equals_the_whole_read() {
+        use std::io::Write;
+        let spec = GridSpec {
+            width: 12,
+            height: 9,
+            cell_m: 0.5,
+        };
+        let opts = PriorOptions::default();
+        let mut rows = Vec::new();
+        for id in 0..6u64 {
+            for k in 0..40 {
+                let t = k as f64 * 0.2;
+                // Some walk, some linger (stops), one leaves the grid.
+                let v = [0.8, 0.05, 1.4, 0.0, 2.0, 0.3][id as usize];
+                let (x, y) = (0.3 + v * t, 0.4 + 0.6 * id as f64 + 0.01 * k as f64);
+                rows.push((id, t, x, y));
+            }
+        }
+        let write = |rows: &[(u64, f64, f64, f64)]| {
+            let mut f = tempfile::NamedTempFile::new().unwrap();
+            writeln!(f, "track_id,t_s,x_m,y_m").unwrap();
+            for (id, t, x, y) in rows {
+                writeln!(f, "{id},{t},{x},{y}").unwrap();
+            }
+            f
+        };
+        let grouped = write(&rows);
+        let src = TrackSource::Csv(grouped.path().to_owned());
+        let whole = build_priors(&src.read().unwrap(), &spec, &opts);
+        assert!(whole.stops.sum() > 0.0 && whole.track_count == 6);
+        assert_eq!(src.build_priors(&spec, &opts).unwrap(), whole);
+        let mut interleaved = rows.clone();
+        interleaved.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        let f = write(&interleaved);
+        let src = TrackSource::Csv(f.path().to_owned());
+        assert_eq!(src.build_priors(&spec, &opts).unwrap(), whole);
     }
 }

@@ -301,34 +301,60 @@ pub fn smoothed_speeds(track: &Track, window_s: f64, tau_s: f64) -> Vec<f64> {
 
 /// Builds the ground-truth grids of `tracks` on `spec`.
 pub fn build_priors(tracks: &TrackSet, spec: &GridSpec, opts: &PriorOptions) -> Priors {
-    let (w, h) = (spec.width, spec.height);
-    let n = w * h;
-    let mut occupancy = vec![0f32; n];
-    let mut stops = vec![0f32; n];
-    let mut dwell = vec![0f64; n];
-    let mut speed_time = vec![0f64; n];
-    // Per-track stamps make "distinct tracks per cell" O(1) per visit.
-    let mut seen = vec![u32::MAX; n];
-    let mut seen_stop = vec![u32::MAX; n];
-    let mut track_count = 0usize;
-    let to_cell = |x: f64, y: f64| (x / spec.cell_m, y / spec.cell_m);
-    for (ti, track) in tracks.tracks.iter().enumerate() {
-        let stamp = ti as u32;
+    let mut builder = PriorsBuilder::new(spec, opts);
+    for track in &tracks.tracks {
+        builder.add(track);
+    }
+    builder.finish()
+}
+
+/// Accumulates ground truth one track at a time, so a long trajectory file
+/// can be streamed through it ([`crate::tracks::stream_tracks`]): memory is
+/// the grids and one track, whatever the number of tracks. Tracks may come
+/// in any order; the grids do not depend on it.
+pub struct PriorsBuilder {
+    spec: GridSpec,
+    opts: PriorOptions,
+    occupancy: Vec<f32>,
+    stops: Vec<f32>,
+    dwell: Vec<f64>,
+    speed_time: Vec<f64>,
+    track_count: usize,
+    /// The current track's visited cells (and those where it stopped), to
+    /// count each track once per cell.
+    visited: Vec<usize>,
+    stopped_at: Vec<usize>,
+}
+
+impl PriorsBuilder {
+    pub fn new(spec: &GridSpec, opts: &PriorOptions) -> Self {
+        let n = spec.width * spec.height;
+        Self {
+            spec: *spec,
+            opts: *opts,
+            occupancy: vec![0.0; n],
+            stops: vec![0.0; n],
+            dwell: vec![0.0; n],
+            speed_time: vec![0.0; n],
+            track_count: 0,
+            visited: Vec::new(),
+            stopped_at: Vec::new(),
+        }
+    }
+
+    /// Adds one track (its samples sorted by time).
+    pub fn add(&mut self, track: &Track) {
+        let (w, h) = (self.spec.width, self.spec.height);
+        let cell_m = self.spec.cell_m;
+        let opts = &self.opts;
+        let to_cell = |x: f64, y: f64| (x / cell_m, y / cell_m);
         let speeds = smoothed_speeds(track, opts.speed_window_s, opts.speed_tau_s);
         let stopped = stopped_samples(track, &speeds, opts);
         let s = &track.samples;
-        let mut touched = false;
-        let mut mark = |col: usize, row: usize, stop: bool| {
-            let k = row * w + col;
-            if seen[k] != stamp {
-                seen[k] = stamp;
-                occupancy[k] += 1.0;
-            }
-            if stop && seen_stop[k] != stamp {
-                seen_stop[k] = stamp;
-                stops[k] += 1.0;
-            }
-        };
+        self.visited.clear();
+        self.stopped_at.clear();
+        let (visited, stopped_at) = (&mut self.visited, &mut self.stopped_at);
+        let (dwell, speed_time) = (&mut self.dwell, &mut self.speed_time);
         for i in 0..s.len() {
             let p = to_cell(s[i].x, s[i].y);
             let joined = i + 1 < s.len() && s[i + 1].t - s[i].t <= opts.max_gap_s;
@@ -338,9 +364,11 @@ pub fn build_priors(tracks: &TrackSet, spec: &GridSpec, opts: &PriorOptions) -> 
                 let v = 0.5 * (speeds[i] + speeds[i + 1]);
                 let stop = stopped[i] && stopped[i + 1];
                 traverse_segment(p, q, w, h, |c, r, frac| {
-                    mark(c, r, stop);
-                    touched = true;
                     let k = r * w + c;
+                    visited.push(k);
+                    if stop {
+                        stopped_at.push(k);
+                    }
                     dwell[k] += frac * dt;
                     speed_time[k] += frac * dt * v;
                 });
@@ -348,33 +376,51 @@ pub fn build_priors(tracks: &TrackSet, spec: &GridSpec, opts: &PriorOptions) -> 
                 // An isolated sample still shows where the person was.
                 let (c, r) = (p.0.floor(), p.1.floor());
                 if c >= 0.0 && r >= 0.0 && (c as usize) < w && (r as usize) < h {
-                    mark(c as usize, r as usize, stopped[i]);
-                    touched = true;
+                    let k = r as usize * w + c as usize;
+                    visited.push(k);
+                    if stopped[i] {
+                        stopped_at.push(k);
+                    }
                 }
             }
         }
-        track_count += touched as usize;
+        self.track_count += !visited.is_empty() as usize;
+        for (cells, grid) in [
+            (visited, &mut self.occupancy),
+            (stopped_at, &mut self.stops),
+        ] {
+            cells.sort_unstable();
+            cells.dedup();
+            for &k in cells.iter() {
+                grid[k] += 1.0;
+            }
+        }
     }
-    let sm = &opts.smoothing;
-    let mut occ = Grid::from_vec(w, h, occupancy).unwrap_or_else(|| Grid::zeros(w, h));
-    sm.occupancy.apply(&mut occ);
-    occ.normalize_sum();
-    let mut stop_grid = Grid::from_vec(w, h, stops).unwrap_or_else(|| Grid::zeros(w, h));
-    sm.stops.apply(&mut stop_grid);
-    stop_grid.normalize_sum();
-    let mut dwell_grid = Grid::from_vec(w, h, dwell.iter().map(|&v| v as f32).collect())
-        .unwrap_or_else(|| Grid::zeros(w, h));
-    let speed_num = Grid::from_vec(w, h, speed_time.iter().map(|&v| v as f32).collect())
-        .unwrap_or_else(|| Grid::zeros(w, h));
-    let speed = weighted_mean(speed_num, dwell_grid.clone(), sm.speed);
-    sm.occupancy.apply(&mut dwell_grid);
-    dwell_grid.normalize_sum();
-    Priors {
-        occupancy: occ,
-        dwell: dwell_grid,
-        stops: stop_grid,
-        speed,
-        track_count,
+
+    /// Smooths and normalises the grids.
+    pub fn finish(self) -> Priors {
+        let (w, h) = (self.spec.width, self.spec.height);
+        let sm = &self.opts.smoothing;
+        let to_f32 = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+        let grid = |v: Vec<f32>| Grid::from_vec(w, h, v).unwrap_or_else(|| Grid::zeros(w, h));
+        let mut occ = grid(self.occupancy);
+        sm.occupancy.apply(&mut occ);
+        occ.normalize_sum();
+        let mut stop_grid = grid(self.stops);
+        sm.stops.apply(&mut stop_grid);
+        stop_grid.normalize_sum();
+        let mut dwell_grid = grid(to_f32(self.dwell));
+        let speed_num = grid(to_f32(self.speed_time));
+        let speed = weighted_mean(speed_num, dwell_grid.clone(), sm.speed);
+        sm.occupancy.apply(&mut dwell_grid);
+        dwell_grid.normalize_sum();
+        Priors {
+            occupancy: occ,
+            dwell: dwell_grid,
+            stops: stop_grid,
+            speed,
+            track_count: self.track_count,
+        }
     }
 }
 
@@ -620,6 +666,49 @@ mod tests {
             p.speed.get(0, 0)
         );
         assert!((p.dwell.sum() - 1.0).abs() < 1e-5);
+    }
+
+    /// The grids do not depend on the order tracks are added in (a streamed
+    /// file hands them over in file order, a whole read sorted by id).
+    #[test]
+    fn ground_truth_does_not_depend_on_track_order() {
+        let spec = GridSpec {
+            width: 6,
+            height: 4,
+            cell_m: 1.0,
+        };
+        let tracks: Vec<Track> = (0..5)
+            .map(|i| {
+                let y = 0.5 + 0.7 * i as f64;
+                let pts: Vec<(f64, f64, f64)> = (0..12)
+                    .map(|k| (k as f64 * 0.5, 0.2 + 0.45 * k as f64 * (i % 3) as f64, y))
+                    .collect();
+                track(i, &pts)
+            })
+            .collect();
+        let opts = PriorOptions::default();
+        let forward = build_priors(
+            &TrackSet {
+                tracks: tracks.clone(),
+            },
+            &spec,
+            &opts,
+        );
+        let mut reversed = tracks;
+        reversed.reverse();
+        let backward = build_priors(&TrackSet { tracks: reversed }, &spec, &opts);
+        assert_eq!(forward.track_count, 5);
+        assert!(forward.stops.sum() > 0.0, "track 0 stands still");
+        for (a, b) in [
+            (&forward.occupancy, &backward.occupancy),
+            (&forward.stops, &backward.stops),
+            (&forward.dwell, &backward.dwell),
+            (&forward.speed, &backward.speed),
+        ] {
+            for (x, y) in a.data().iter().zip(b.data()) {
+                assert!((x - y).abs() <= 1e-6 * x.abs().max(1e-6), "{x} {y}");
+            }
+        }
     }
 
     #[test]

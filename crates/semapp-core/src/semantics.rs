@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::grid::{axis_weights, cells_that_fit, resample_area, Layers};
+use crate::grid::{axis_weights, cells_that_fit, Layers};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SemanticsError {
@@ -587,15 +587,28 @@ impl PixelMap {
     /// fraction of the cell's area covered by that class (area-weighted,
     /// never a nearest-neighbour pick). Overlay channels without a layer are 0.
     pub fn rasterize(&self, set: &ClassSet, metres_per_pixel: f64, cell_m: f64) -> Result<Layers> {
+        let (ow, oh) = self.raster_size(metres_per_pixel, cell_m)?;
+        let mut out = Layers::zeros(set.len(), ow, oh);
+        self.rasterize_bands::<SemanticsError>(set, metres_per_pixel, cell_m, |o0, band| {
+            for c in 0..band.channels() {
+                out.channel_mut(c)[o0 * ow..o0 * ow + band.channel(c).len()]
+                    .copy_from_slice(band.channel(c));
+            }
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// The `(width, height)` in cells of [`PixelMap::rasterize`]'s output.
+    pub fn raster_size(&self, metres_per_pixel: f64, cell_m: f64) -> Result<(usize, usize)> {
         if !(metres_per_pixel > 0.0 && cell_m > 0.0) {
             return Err(SemanticsError::BadScale {
                 metres_per_pixel,
                 cell_m,
             });
         }
-        let (w, h) = (self.width as usize, self.height as usize);
-        let ow = cells_that_fit(w, metres_per_pixel, cell_m);
-        let oh = cells_that_fit(h, metres_per_pixel, cell_m);
+        let ow = cells_that_fit(self.width as usize, metres_per_pixel, cell_m);
+        let oh = cells_that_fit(self.height as usize, metres_per_pixel, cell_m);
         if ow == 0 || oh == 0 {
             return Err(SemanticsError::TooSmall {
                 width: self.width,
@@ -604,56 +617,88 @@ impl PixelMap {
                 cell_m,
             });
         }
+        Ok((ow, oh))
+    }
+
+    /// [`PixelMap::rasterize`] a band of [`RASTER_BAND`] output rows at a
+    /// time: `band(first_row, layers)` gets every channel of those rows
+    /// (`[C, rows, W]`), top to bottom, so a map larger than memory can be
+    /// written as it is rasterised. Memory is the input rows of one band.
+    pub fn rasterize_bands<E: From<SemanticsError>>(
+        &self,
+        set: &ClassSet,
+        metres_per_pixel: f64,
+        cell_m: f64,
+        mut band: impl FnMut(usize, &Layers) -> std::result::Result<(), E>,
+    ) -> std::result::Result<(), E> {
+        let (ow, oh) = self.raster_size(metres_per_pixel, cell_m)?;
+        let (w, h) = (self.width as usize, self.height as usize);
         let ratio = cell_m / metres_per_pixel;
         let nc = set.len();
         let wx = axis_weights(w, ow, ratio);
         let wy = axis_weights(h, oh, ratio);
-        let mut out = Layers::zeros(nc, ow, oh);
-        // A band of output rows at a time, so that the horizontal pass holds
-        // the input rows of one band, not of the map (the same sums in the
-        // same order as a single band).
-        const BAND: usize = 256;
-        for o0 in (0..oh).step_by(BAND) {
-            let o1 = (o0 + BAND).min(oh);
+        for o0 in (0..oh).step_by(RASTER_BAND) {
+            let o1 = (o0 + RASTER_BAND).min(oh);
+            let mut out = Layers::zeros(nc, ow, o1 - o0);
             let rows = wy[o0..o1].iter().flatten().map(|&(r, _)| r);
             let (r0, r1) = rows.fold((usize::MAX, 0), |(a, b), r| (a.min(r), b.max(r + 1)));
-            if r0 >= r1 {
-                continue;
-            }
-            // Horizontal pass straight from class indices: one scatter per
-            // pixel instead of one pass per one-hot channel.
-            let band_len = (r1 - r0) * ow;
-            let mut tmp = vec![0f32; nc * band_len];
-            for r in r0..r1 {
-                let row = &self.classes[r * w..(r + 1) * w];
-                for (k, weights) in wx.iter().enumerate() {
-                    for &(i, wt) in weights {
-                        tmp[row[i] as usize * band_len + (r - r0) * ow + k] += wt;
-                    }
-                }
-            }
-            for c in 0..set.exclusive_count() {
-                let src = &tmp[c * band_len..(c + 1) * band_len];
-                let dst = out.channel_mut(c);
-                for (orow, weights) in wy[o0..o1].iter().enumerate() {
-                    let orow = o0 + orow;
-                    let d = &mut dst[orow * ow..(orow + 1) * ow];
-                    for &(r, wt) in weights {
-                        let r = r - r0;
-                        for (dv, sv) in d.iter_mut().zip(&src[r * ow..(r + 1) * ow]) {
-                            *dv += sv * wt;
+            if r0 < r1 {
+                // Horizontal pass straight from class indices: one scatter per
+                // pixel instead of one pass per one-hot channel.
+                let band_len = (r1 - r0) * ow;
+                let mut tmp = vec![0f32; nc * band_len];
+                for r in r0..r1 {
+                    let row = &self.classes[r * w..(r + 1) * w];
+                    for (k, weights) in wx.iter().enumerate() {
+                        for &(i, wt) in weights {
+                            tmp[row[i] as usize * band_len + (r - r0) * ow + k] += wt;
                         }
                     }
                 }
+                for c in 0..set.exclusive_count() {
+                    vertical_pass(
+                        &tmp[c * band_len..(c + 1) * band_len],
+                        &wy[o0..o1],
+                        r0,
+                        ow,
+                        out.channel_mut(c),
+                    );
+                }
+                for (idx, cover) in &self.overlays {
+                    // The same sums in the same order as `resample_area`.
+                    let mut tmp = vec![0f32; band_len];
+                    for r in r0..r1 {
+                        let row = &cover[r * w..(r + 1) * w];
+                        let t = &mut tmp[(r - r0) * ow..(r - r0 + 1) * ow];
+                        for (o, weights) in t.iter_mut().zip(&wx) {
+                            *o = weights.iter().map(|&(i, wt)| row[i] * wt).sum();
+                        }
+                    }
+                    vertical_pass(&tmp, &wy[o0..o1], r0, ow, out.channel_mut(*idx));
+                }
             }
+            band(o0, &out)?;
         }
-        for (idx, cover) in &self.overlays {
-            let g = resample_area(cover, w, h, metres_per_pixel, cell_m);
-            out.channel_mut(*idx).copy_from_slice(g.data());
-        }
-        Ok(out)
+        Ok(())
     }
 }
+
+/// Output rows of a band from its horizontally resampled input rows
+/// (`src`: rows `r0..` of width `ow`), with each output row's row weights.
+fn vertical_pass(src: &[f32], wy: &[Vec<(usize, f32)>], r0: usize, ow: usize, dst: &mut [f32]) {
+    for (orow, weights) in wy.iter().enumerate() {
+        let d = &mut dst[orow * ow..(orow + 1) * ow];
+        for &(r, wt) in weights {
+            let r = r - r0;
+            for (dv, sv) in d.iter_mut().zip(&src[r * ow..(r + 1) * ow]) {
+                *dv += sv * wt;
+            }
+        }
+    }
+}
+
+/// Output rows per band of [`PixelMap::rasterize_bands`].
+pub const RASTER_BAND: usize = 256;
 
 #[cfg(test)]
 mod tests {
@@ -736,6 +781,40 @@ mod tests {
     /// A map taller than one band of output rows: each cell's fractions are
     /// the area-weighted class counts of the pixels it covers, computed
     /// here cell by cell, and sum to 1.
+    /// Bands come top to bottom and cover the map once; an overlay rasterised
+    /// band by band is the whole-map area resampling of its coverage, exactly.
+    #[test]
+    fn overlay_bands_equal_the_whole_map_resampling() {
+        let set = ClassSet::sdd13();
+        let idx = set.index_of(SHADED_AREA).unwrap();
+        let (w, h) = (7usize, 1500usize);
+        let cover: Vec<f32> = (0..w * h).map(|i| ((i * 31) % 17) as f32 / 16.0).collect();
+        let pm = PixelMap {
+            width: w as u32,
+            height: h as u32,
+            classes: (0..w * h).map(|i| (i % 3) as u8).collect(),
+            overlays: vec![(idx, cover.clone())],
+            snapped_off_legend: 0,
+        };
+        let (mpp, cell) = (0.1, 0.3);
+        let mut firsts = Vec::new();
+        let mut rows = 0;
+        pm.rasterize_bands::<SemanticsError>(&set, mpp, cell, |o0, band| {
+            assert_eq!(o0, rows);
+            assert_eq!(band.channels(), set.len());
+            firsts.push(o0);
+            rows += band.height();
+            Ok(())
+        })
+        .unwrap();
+        let whole = pm.rasterize(&set, mpp, cell).unwrap();
+        assert_eq!(rows, whole.height());
+        // 500 rows of cells: two bands.
+        assert_eq!(firsts, [0, RASTER_BAND]);
+        let g = crate::grid::resample_area(&cover, w, h, mpp, cell);
+        assert_eq!(whole.channel(idx), g.data());
+    }
+
     #[test]
     fn rasterize_in_bands_matches_cell_by_cell_fractions() {
         let set = ClassSet::ynet5();

@@ -104,22 +104,130 @@ impl SddOptions {
     }
 }
 
+/// A trajectory file's layout.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TrackFormat {
+    /// SDD `annotations.txt`, pixels converted by the options.
+    Sdd(SddOptions),
+    /// The plain CSV `track_id,t_s,x_m,y_m` of [`read_track_csv`].
+    Csv,
+}
+
+/// How [`stream_tracks`] ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Streamed {
+    /// Every track was handed over, this many of them.
+    Tracks(usize),
+    /// The track on this line had already been handed over: the file's rows
+    /// are not grouped by track, and nothing handed over so far is complete.
+    Ungrouped { line: usize },
+}
+
 /// Reads an SDD `annotations.txt`: space-separated
 /// `track xmin ymin xmax ymax frame lost occluded generated "label"`, one row
-/// per track per frame. Streams the file line by line into one reused
-/// buffer; keeps the box centre of rows whose label is selected.
+/// per track per frame. Keeps the box centre of rows whose label is selected.
 pub fn read_sdd_annotations(path: &Path, opts: &SddOptions) -> Result<TrackSet> {
+    read_tracks(path, &TrackFormat::Sdd(opts.clone()))
+}
+
+/// Reads a plain trajectory CSV `track_id,t_s,x_m,y_m` (header optional;
+/// `#` comments and blank lines ignored). All tracks get the label "Pedestrian".
+pub fn read_track_csv(path: &Path) -> Result<TrackSet> {
+    read_tracks(path, &TrackFormat::Csv)
+}
+
+/// Reads a whole trajectory file, its rows in any order: tracks sorted by
+/// id, each sorted by time.
+pub fn read_tracks(path: &Path, format: &TrackFormat) -> Result<TrackSet> {
+    let mut rows: HashMap<u64, Track> = HashMap::new();
+    for_each_row(path, format, |id, label, sample, _| {
+        rows.entry(id)
+            .or_insert_with(|| new_track(id, label))
+            .samples
+            .push(sample);
+    })?;
+    Ok(TrackSet::from_rows(rows))
+}
+
+/// Streams a trajectory file whose rows are grouped by track (each track's
+/// rows contiguous, as in SDD's files and [`write_track_csv`]'s): `each`
+/// gets every track, sorted by time, as soon as its last row is read, so
+/// memory holds one track however long the file. A track that reappears
+/// after its group ended stops the stream with [`Streamed::Ungrouped`]:
+/// the caller then starts again from [`read_tracks`].
+pub fn stream_tracks(
+    path: &Path,
+    format: &TrackFormat,
+    mut each: impl FnMut(Track),
+) -> Result<Streamed> {
+    let mut finished: std::collections::HashSet<u64> = std::collections::HashSet::new();
+    let mut current: Option<Track> = None;
+    let mut handed = 0usize;
+    let ungrouped = std::cell::Cell::new(None);
+    let mut finish = |mut track: Track| {
+        track.samples.sort_by(|a, b| a.t.total_cmp(&b.t));
+        handed += 1;
+        each(track);
+    };
+    let mut rows = |id: u64, label: &[u8], sample: Sample, line: usize| match &mut current {
+        Some(t) if t.id == id => t.samples.push(sample),
+        _ if finished.contains(&id) => ungrouped.set(Some(line)),
+        _ => {
+            let mut next = new_track(id, label);
+            next.samples.push(sample);
+            if let Some(done) = current.replace(next) {
+                finished.insert(done.id);
+                finish(done);
+            }
+        }
+    };
+    for_each_row_until(path, format, &mut rows, || ungrouped.get().is_some())?;
+    if let Some(line) = ungrouped.get() {
+        return Ok(Streamed::Ungrouped { line });
+    }
+    if let Some(done) = current.take() {
+        finish(done);
+    }
+    Ok(Streamed::Tracks(handed))
+}
+
+fn new_track(id: u64, label: &[u8]) -> Track {
+    Track {
+        id,
+        label: String::from_utf8_lossy(label).into_owned(),
+        samples: Vec::new(),
+    }
+}
+
+fn for_each_row(
+    path: &Path,
+    format: &TrackFormat,
+    mut row: impl FnMut(u64, &[u8], Sample, usize),
+) -> Result<()> {
+    for_each_row_until(path, format, &mut row, || false)
+}
+
+/// Calls `row(id, label, sample, line)` for every kept row of the file, one
+/// line in memory at a time, until `stop()` says so; errors name file and line.
+fn for_each_row_until(
+    path: &Path,
+    format: &TrackFormat,
+    row: &mut impl FnMut(u64, &[u8], Sample, usize),
+    mut stop: impl FnMut() -> bool,
+) -> Result<()> {
     let file = File::open(path).map_err(crate::io::at(path))?;
     let mut reader = BufReader::with_capacity(1 << 16, file);
-    let wanted: Vec<Vec<u8>> = opts
-        .labels
-        .iter()
-        .map(|l| l.to_ascii_lowercase().into_bytes())
-        .collect();
-    let mut rows: HashMap<u64, Track> = HashMap::new();
+    let wanted: Vec<Vec<u8>> = match format {
+        TrackFormat::Sdd(opts) => opts
+            .labels
+            .iter()
+            .map(|l| l.to_ascii_lowercase().into_bytes())
+            .collect(),
+        TrackFormat::Csv => Vec::new(),
+    };
     let mut buf = Vec::with_capacity(128);
     let mut line_no = 0usize;
-    loop {
+    while !stop() {
         buf.clear();
         let n = reader
             .read_until(b'\n', &mut buf)
@@ -129,37 +237,80 @@ pub fn read_sdd_annotations(path: &Path, opts: &SddOptions) -> Result<TrackSet> 
         }
         line_no += 1;
         let line = trim_ascii(&buf);
-        if line.is_empty() {
-            continue;
-        }
-        let row = parse_sdd_row(line).map_err(|message| TracksError::Syntax {
+        let syntax = |message: String| TracksError::Syntax {
             path: path.to_owned(),
             line: line_no,
             message,
-        })?;
-        if row.lost && !opts.keep_lost {
-            continue;
-        }
-        if !wanted.is_empty() && !wanted.iter().any(|w| row.label.eq_ignore_ascii_case(w)) {
-            continue;
-        }
-        let cx = 0.5 * (row.xmin + row.xmax) as f64;
-        let cy = 0.5 * (row.ymin + row.ymax) as f64;
-        let sample = Sample {
-            t: row.frame as f64 / opts.fps,
-            x: cx * opts.metres_per_pixel,
-            y: cy * opts.metres_per_pixel,
         };
-        rows.entry(row.track)
-            .or_insert_with(|| Track {
-                id: row.track,
-                label: String::from_utf8_lossy(row.label).into_owned(),
-                samples: Vec::new(),
-            })
-            .samples
-            .push(sample);
+        match format {
+            TrackFormat::Sdd(opts) => {
+                if line.is_empty() {
+                    continue;
+                }
+                let r = parse_sdd_row(line).map_err(syntax)?;
+                if r.lost && !opts.keep_lost {
+                    continue;
+                }
+                if !wanted.is_empty() && !wanted.iter().any(|w| r.label.eq_ignore_ascii_case(w)) {
+                    continue;
+                }
+                let cx = 0.5 * (r.xmin + r.xmax) as f64;
+                let cy = 0.5 * (r.ymin + r.ymax) as f64;
+                let sample = Sample {
+                    t: r.frame as f64 / opts.fps,
+                    x: cx * opts.metres_per_pixel,
+                    y: cy * opts.metres_per_pixel,
+                };
+                row(r.track, r.label, sample, line_no);
+            }
+            TrackFormat::Csv => {
+                if line.is_empty() || line.starts_with(b"#") {
+                    continue;
+                }
+                match parse_csv_row(line, line_no == 1).map_err(syntax)? {
+                    Some((id, sample)) => row(id, b"Pedestrian", sample, line_no),
+                    None => continue, // header
+                }
+            }
+        }
     }
-    Ok(TrackSet::from_rows(rows))
+    Ok(())
+}
+
+/// One `track_id,t_s,x_m,y_m` row; `None` for a header on the first line.
+fn parse_csv_row(line: &[u8], first: bool) -> std::result::Result<Option<(u64, Sample)>, String> {
+    let line = std::str::from_utf8(line).map_err(|_| "not UTF-8 text".to_string())?;
+    let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+    if fields.len() != 4 {
+        return Err(format!(
+            "expected 4 fields track_id,t_s,x_m,y_m, got {}",
+            fields.len()
+        ));
+    }
+    if first && fields[0].parse::<u64>().is_err() {
+        return Ok(None);
+    }
+    let id: u64 = fields[0]
+        .parse()
+        .map_err(|_| format!("track_id \"{}\" is not an integer", fields[0]))?;
+    let num = |k: usize, name: &str| -> std::result::Result<f64, String> {
+        let v: f64 = fields[k]
+            .parse()
+            .map_err(|_| format!("{name} \"{}\" is not a number", fields[k]))?;
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(format!("{name} is not finite"))
+        }
+    };
+    Ok(Some((
+        id,
+        Sample {
+            t: num(1, "t_s")?,
+            x: num(2, "x_m")?,
+            y: num(3, "y_m")?,
+        },
+    )))
 }
 
 struct SddRow<'a> {
@@ -257,63 +408,6 @@ fn parse_sdd_row(line: &[u8]) -> std::result::Result<SddRow<'_>, String> {
         lost: v[6] == 1,
         label,
     })
-}
-
-/// Reads a plain trajectory CSV `track_id,t_s,x_m,y_m` (header optional;
-/// `#` comments and blank lines ignored). All tracks get the label "Pedestrian".
-pub fn read_track_csv(path: &Path) -> Result<TrackSet> {
-    let file = File::open(path).map_err(crate::io::at(path))?;
-    let reader = BufReader::new(file);
-    let mut rows: HashMap<u64, Track> = HashMap::new();
-    for (i, line) in reader.lines().enumerate() {
-        let line = line.map_err(crate::io::at(path))?;
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let syntax = |message: String| TracksError::Syntax {
-            path: path.to_owned(),
-            line: i + 1,
-            message,
-        };
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        if fields.len() != 4 {
-            return Err(syntax(format!(
-                "expected 4 fields track_id,t_s,x_m,y_m, got {}",
-                fields.len()
-            )));
-        }
-        if i == 0 && fields[0].parse::<u64>().is_err() {
-            continue; // header
-        }
-        let id: u64 = fields[0]
-            .parse()
-            .map_err(|_| syntax(format!("track_id \"{}\" is not an integer", fields[0])))?;
-        let num = |k: usize, name: &str| -> Result<f64> {
-            let v: f64 = fields[k]
-                .parse()
-                .map_err(|_| syntax(format!("{name} \"{}\" is not a number", fields[k])))?;
-            if v.is_finite() {
-                Ok(v)
-            } else {
-                Err(syntax(format!("{name} is not finite")))
-            }
-        };
-        let s = Sample {
-            t: num(1, "t_s")?,
-            x: num(2, "x_m")?,
-            y: num(3, "y_m")?,
-        };
-        rows.entry(id)
-            .or_insert_with(|| Track {
-                id,
-                label: "Pedestrian".into(),
-                samples: Vec::new(),
-            })
-            .samples
-            .push(s);
-    }
-    Ok(TrackSet::from_rows(rows))
 }
 
 /// Writes tracks as the plain CSV that [`read_track_csv`] reads.
@@ -488,6 +582,47 @@ mod tests {
         let bad = write_tmp("1,0,nan-ish,4\n");
         let msg = read_track_csv(bad.path()).unwrap_err().to_string();
         assert!(msg.contains(":1: x_m"), "{msg}");
+    }
+
+    #[test]
+    fn streaming_hands_over_the_tracks_the_whole_read_gives() {
+        // Grouped by track, frames out of order inside a track, a biker between.
+        let f = write_tmp(
+            "3 0 0 2 2 30 0 0 0 \"Pedestrian\"\n\
+             3 2 0 4 2 0 0 0 0 \"Pedestrian\"\n\
+             7 0 0 2 2 0 0 0 0 \"Biker\"\n\
+             1 4 4 6 6 60 0 0 0 \"Pedestrian\"\n\
+             1 4 6 6 8 90 0 0 0 \"Pedestrian\"\n",
+        );
+        let format = TrackFormat::Sdd(SddOptions::pedestrians(0.5));
+        let mut streamed = Vec::new();
+        let end = stream_tracks(f.path(), &format, |t| streamed.push(t)).unwrap();
+        assert_eq!(end, Streamed::Tracks(2));
+        // File order (3 then 1), each sorted by time; the whole read sorts by id.
+        assert_eq!(streamed.iter().map(|t| t.id).collect::<Vec<_>>(), [3, 1]);
+        assert_eq!(streamed[0].samples[0].t, 0.0);
+        let mut whole = read_tracks(f.path(), &format).unwrap().tracks;
+        whole.reverse();
+        assert_eq!(streamed, whole);
+    }
+
+    #[test]
+    fn streaming_stops_at_a_track_that_comes_back() {
+        let f = write_tmp("track_id,t_s,x_m,y_m\n1,0,0,0\n2,0,1,1\n\n1,1,0,1\n2,1,1,2\n");
+        let mut handed = 0;
+        let end = stream_tracks(f.path(), &TrackFormat::Csv, |_| handed += 1).unwrap();
+        assert_eq!(end, Streamed::Ungrouped { line: 5 });
+        assert_eq!(handed, 1);
+        // The whole read takes rows in any order.
+        let ts = read_track_csv(f.path()).unwrap();
+        assert_eq!(ts.len(), 2);
+        assert_eq!(ts.sample_count(), 4);
+        // Errors still name the line, streamed or not.
+        let bad = write_tmp("1,0,0,0\n1,1,x,0\n");
+        let msg = stream_tracks(bad.path(), &TrackFormat::Csv, |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains(":2: x_m \"x\" is not a number"), "{msg}");
     }
 
     #[test]

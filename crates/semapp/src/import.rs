@@ -7,7 +7,7 @@ use clap::{Args, Subcommand};
 
 use semapp_core::dataset::{DatasetWriter, Scene};
 use semapp_core::import::{
-    import_map, import_sdd, import_semapp2, ImportOptions, MapSource, TrackSource,
+    import_map_streamed, import_sdd, import_semapp2, ImportOptions, MapSource, TrackSource,
 };
 use semapp_core::priors::{BoxSmoothing, PriorOptions, PriorSmoothing};
 use semapp_core::semantics::{ClassSet, ColourTolerance};
@@ -208,16 +208,29 @@ fn with_import_bar<T>(run: impl FnOnce(&(dyn Fn(&str, usize) + Sync)) -> T) -> T
 /// Stages scenes and commits them all at once, so that an error leaves no
 /// partial dataset; existing scenes of the same name are replaced only if `overwrite`.
 pub(crate) fn write_dataset(out: &Path, scenes: &[Scene], overwrite: bool) -> Result<()> {
+    write_dataset_with(out, overwrite, |w| {
+        for s in scenes {
+            w.add(s)
+                .with_context(|| format!("cannot write scene {}", s.meta.name))?;
+        }
+        Ok(())
+    })
+}
+
+/// [`write_dataset`] for scenes that `stage` writes into the writer itself
+/// (streamed semantics); the commit happens only if it succeeds.
+pub(crate) fn write_dataset_with<T>(
+    out: &Path,
+    overwrite: bool,
+    stage: impl FnOnce(&mut DatasetWriter) -> Result<T>,
+) -> Result<T> {
     let mut w = DatasetWriter::create(out)
         .with_context(|| format!("cannot create dataset {}", out.display()))?
         .overwrite(overwrite);
-    for s in scenes {
-        w.add(s)
-            .with_context(|| format!("cannot write scene {}", s.meta.name))?;
-    }
+    let staged = stage(&mut w)?;
     w.commit()
         .with_context(|| format!("cannot move scenes into {}", out.display()))?;
-    Ok(())
+    Ok(staged)
 }
 
 pub fn run(cmd: ImportCommand) -> Result<()> {
@@ -249,8 +262,10 @@ pub fn run(cmd: ImportCommand) -> Result<()> {
             (scenes, common.out, common.overwrite)
         }
         ImportCommand::Sim { sim_dir, common } => {
-            let scenes = crate::simulate::import_scenes(&sim_dir, &common.options()?)?;
-            (scenes, common.out, common.overwrite)
+            let opts = common.options()?;
+            let metas = crate::simulate::import(&sim_dir, &common.out, &opts, common.overwrite)?;
+            let with_gt = metas.iter().filter(|m| m.track_count.is_some()).count();
+            return report_written(metas.len(), with_gt, &common.out);
         }
         ImportCommand::Map {
             map,
@@ -288,17 +303,26 @@ pub fn run(cmd: ImportCommand) -> Result<()> {
                 tracks,
                 reference,
             };
-            let scene = import_map(&src, &opts)
-                .with_context(|| format!("importing map {}", src.map.display()))?;
-            (vec![scene], common.out, common.overwrite)
+            // The map's semantics go to disk band by band: a city-sized
+            // map never holds its class fractions in memory.
+            let parts = write_dataset_with(&common.out, common.overwrite, |w| {
+                w.add_streamed(&src.name.clone(), |sink| {
+                    import_map_streamed(&src, &opts, sink)
+                })
+                .with_context(|| format!("importing map {}", src.map.display()))
+            })?;
+            let with_gt = parts.occupancy.is_some() as usize;
+            return report_written(1, with_gt, &common.out);
         }
     };
     write_dataset(&out, &scenes, overwrite)?;
     let with_gt = scenes.iter().filter(|s| s.has_ground_truth()).count();
+    report_written(scenes.len(), with_gt, &out)
+}
+
+fn report_written(scenes: usize, with_ground_truth: usize, out: &Path) -> Result<()> {
     println!(
-        "wrote {} scene(s) ({} with ground truth) to {}",
-        scenes.len(),
-        with_gt,
+        "wrote {scenes} scene(s) ({with_ground_truth} with ground truth) to {}",
         out.display()
     );
     Ok(())

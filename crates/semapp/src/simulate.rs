@@ -5,10 +5,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use semapp_core::dataset::Scene;
+use semapp_core::dataset::SceneMeta;
 use semapp_core::import::ImportOptions;
 use semapp_core::sim::{
-    import_simulation, write_simulation, PlaceWeights, SimConfig, SimManifest, SimScene,
+    import_simulation_into, write_simulation, PlaceWeights, SimConfig, SimManifest, SimScene,
 };
 
 #[derive(Args, Clone)]
@@ -127,17 +127,19 @@ pub fn simulate(cfg: &SimConfig, out: &Path) -> Result<SimManifest> {
     Ok(manifest)
 }
 
-/// Reads the scenes of a simulation folder through the map importer.
-pub fn import_scenes(dir: &Path, opts: &ImportOptions) -> Result<Vec<Scene>> {
-    import_simulation(dir, opts)
-        .with_context(|| format!("importing the simulation in {}", dir.display()))
-}
-
-/// Imports a simulation folder into a dataset (replacing scenes of the same name if `overwrite`).
-pub fn import(dir: &Path, dataset: &Path, opts: &ImportOptions, overwrite: bool) -> Result<usize> {
-    let scenes = import_scenes(dir, opts)?;
-    crate::import::write_dataset(dataset, &scenes, overwrite)?;
-    Ok(scenes.len())
+/// Imports a simulation folder into a dataset, scene by scene with each
+/// scene's semantics streamed to disk (replacing scenes of the same name if
+/// `overwrite`); nothing moves into the dataset unless every scene imports.
+pub fn import(
+    dir: &Path,
+    dataset: &Path,
+    opts: &ImportOptions,
+    overwrite: bool,
+) -> Result<Vec<SceneMeta>> {
+    crate::import::write_dataset_with(dataset, overwrite, |w| {
+        import_simulation_into(dir, opts, w)
+            .with_context(|| format!("importing the simulation in {}", dir.display()))
+    })
 }
 
 pub fn run(args: SimArgs) -> Result<()> {
@@ -159,7 +161,7 @@ pub fn run(args: SimArgs) -> Result<()> {
         args.out.display()
     );
     if let Some(ds) = &args.import {
-        let n = import(&args.out, ds, &ImportOptions::default(), args.overwrite)?;
+        let n = import(&args.out, ds, &ImportOptions::default(), args.overwrite)?.len();
         println!("imported {n} scene(s) into {}", ds.display());
     }
     Ok(())

@@ -18,8 +18,10 @@ use serde::{Deserialize, Serialize};
 pub use city::{generate_city, CityLayout, CityMap, Surface};
 pub use walk::{simulate_pedestrians, Behaviour, PlaceWeights, WalkStats};
 
-use crate::dataset::Scene;
-use crate::import::{import_map, ImportError, ImportOptions, MapSource, TrackSource};
+use crate::dataset::{DatasetWriter, Scene, SceneMeta};
+use crate::import::{
+    import_map, import_map_streamed, ImportError, ImportOptions, MapSource, TrackSource,
+};
 use crate::io::at as io;
 use crate::semantics::{ClassSet, SHADED_AREA};
 use crate::tracks::TrackSet;
@@ -399,7 +401,7 @@ pub fn read_manifest(dir: &Path) -> Result<SimManifest> {
 }
 
 /// Imports every scene of a simulation folder through the ordinary map
-/// importer (colour PNG, shades overlay, SDD annotations).
+/// importer (colour PNG, shades overlay, SDD annotations), in memory.
 pub fn import_simulation(dir: &Path, opts: &ImportOptions) -> Result<Vec<Scene>> {
     let manifest = read_manifest(dir)?;
     use rayon::prelude::*;
@@ -407,30 +409,62 @@ pub fn import_simulation(dir: &Path, opts: &ImportOptions) -> Result<Vec<Scene>>
         .scenes
         .par_iter()
         .map(|s| {
-            let d = dir.join(&s.name);
-            let src = MapSource {
-                name: s.name.clone(),
-                map: d.join(MAP_FILE),
-                class_set: ClassSet::sdd13(),
-                metres_per_pixel: manifest.config.map_m_per_px,
-                shades: Some(d.join(SHADES_FILE)),
-                // A map simulated without pedestrians has no ground truth.
-                tracks: (manifest.config.behaviour.arrival_rate > 0.0).then(|| TrackSource::Sdd {
-                    path: d.join(ANNOTATIONS_FILE),
-                    metres_per_pixel: manifest.config.video_m_per_px,
-                    labels: vec!["Pedestrian".into()],
-                }),
-                reference: Some(d.join(MAP_FILE)),
-            };
-            let mut scene = import_map(&src, opts).map_err(Box::new)?;
-            scene.meta.provenance.source = "sim".into();
-            scene.meta.provenance.notes = format!(
-                "semapp sim, seed {}, {} pedestrians",
-                manifest.config.seed, s.stats.pedestrians
-            );
+            let mut scene = import_map(&scene_source(dir, &manifest, s), opts).map_err(Box::new)?;
+            mark_simulated(&mut scene.meta, &manifest, s);
             Ok(scene)
         })
         .collect()
+}
+
+/// [`import_simulation`] straight into a dataset's staging, one scene at a
+/// time, each scene's semantics written as they are rasterised (a city-sized
+/// map never holds its class fractions in memory). Returns the scenes'
+/// metadata; the caller commits the writer.
+pub fn import_simulation_into(
+    dir: &Path,
+    opts: &ImportOptions,
+    writer: &mut DatasetWriter,
+) -> Result<Vec<SceneMeta>> {
+    let manifest = read_manifest(dir)?;
+    let mut metas = Vec::with_capacity(manifest.scenes.len());
+    for s in &manifest.scenes {
+        let src = scene_source(dir, &manifest, s);
+        let parts = writer
+            .add_streamed(&s.name, |sink| {
+                let mut parts = import_map_streamed(&src, opts, sink)?;
+                mark_simulated(&mut parts.meta, &manifest, s);
+                Ok::<_, ImportError>(parts)
+            })
+            .map_err(Box::new)?;
+        metas.push(parts.meta);
+    }
+    Ok(metas)
+}
+
+fn scene_source(dir: &Path, manifest: &SimManifest, s: &SceneEntry) -> MapSource {
+    let d = dir.join(&s.name);
+    MapSource {
+        name: s.name.clone(),
+        map: d.join(MAP_FILE),
+        class_set: ClassSet::sdd13(),
+        metres_per_pixel: manifest.config.map_m_per_px,
+        shades: Some(d.join(SHADES_FILE)),
+        // A map simulated without pedestrians has no ground truth.
+        tracks: (manifest.config.behaviour.arrival_rate > 0.0).then(|| TrackSource::Sdd {
+            path: d.join(ANNOTATIONS_FILE),
+            metres_per_pixel: manifest.config.video_m_per_px,
+            labels: vec!["Pedestrian".into()],
+        }),
+        reference: Some(d.join(MAP_FILE)),
+    }
+}
+
+fn mark_simulated(meta: &mut SceneMeta, manifest: &SimManifest, s: &SceneEntry) {
+    meta.provenance.source = "sim".into();
+    meta.provenance.notes = format!(
+        "semapp sim, seed {}, {} pedestrians",
+        manifest.config.seed, s.stats.pedestrians
+    );
 }
 
 #[cfg(test)]

@@ -292,3 +292,56 @@ fn simulated_files_import_through_the_map_importer() {
         }
     }
 }
+
+/// Importing straight into a dataset, the semantics written band by band,
+/// gives the files of the in-memory import byte for byte; an import that
+/// fails leaves the dataset as it was.
+#[test]
+fn streamed_import_writes_the_in_memory_import_files() {
+    let mut cfg = small_config(5);
+    cfg.scenes = 2;
+    cfg.width_m = 30.0;
+    // 120 m: 300 rows of cells, two bands of the rasteriser.
+    cfg.height_m = 120.0;
+    cfg.behaviour.duration_s = 60.0;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("sim");
+    write_simulation(&cfg, &dir, &|_| {}).unwrap();
+    let opts = ImportOptions::default();
+    let memory = tmp.path().join("memory");
+    let mut w = DatasetWriter::create(&memory).unwrap();
+    for scene in import_simulation(&dir, &opts).unwrap() {
+        assert!(scene.meta.height > crate::semantics::RASTER_BAND);
+        w.add(&scene).unwrap();
+    }
+    w.commit().unwrap();
+    let streamed = tmp.path().join("streamed");
+    let mut w = DatasetWriter::create(&streamed).unwrap();
+    let metas = import_simulation_into(&dir, &opts, &mut w).unwrap();
+    assert_eq!(metas.len(), 2);
+    assert!(metas.iter().all(|m| m.track_count.is_some()));
+    w.commit().unwrap();
+    for m in &metas {
+        for file in [
+            "scene.toml",
+            "semantics.npy",
+            "occupancy.npy",
+            "dwell.npy",
+            "stops.npy",
+            "speed.npy",
+            "reference.png",
+        ] {
+            let a = std::fs::read(memory.join(&m.name).join(file)).unwrap();
+            let b = std::fs::read(streamed.join(&m.name).join(file)).unwrap();
+            assert!(a == b, "{}/{file} differs", m.name);
+        }
+    }
+    // A scene whose map is gone: the error names it, nothing is committed.
+    std::fs::remove_file(dir.join("city-001").join(MAP_FILE)).unwrap();
+    let failed = tmp.path().join("failed");
+    let mut w = DatasetWriter::create(&failed).unwrap();
+    let err = import_simulation_into(&dir, &opts, &mut w).unwrap_err();
+    assert!(err.to_string().contains("city-001"), "{err}");
+    drop(w);
+    assert_eq!(std::fs::read_dir(&failed).unwrap().count(), 0);
+}
