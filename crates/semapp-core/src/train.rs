@@ -170,6 +170,10 @@ pub struct TrainConfig {
     /// The log-linear prior's features and penalty (with `Poisson { prior: LogLinear }`).
     #[serde(default)]
     pub loglinear: LogLinearConfig,
+    /// Weights to start from instead of a random initialisation (e.g. a run
+    /// pretrained on simulated cities: its `best.bpk`); the same model spec.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
 }
 
 fn default_val_stride() -> usize {
@@ -184,6 +188,14 @@ impl TrainConfig {
         }
         if self.recipe.epochs == 0 {
             return Err(TrainError::Setup("epochs must be at least 1".into()));
+        }
+        if let Some(init) = &self.init {
+            if !init.is_file() {
+                return Err(TrainError::Setup(format!(
+                    "initial weights {} not found (a run's best.bpk)",
+                    init.display()
+                )));
+            }
         }
         if self.val_stride == 0 {
             return Err(TrainError::Setup(
@@ -420,6 +432,16 @@ pub fn learning_rate(recipe: &Recipe, kind: ModelKind, t: f64, global_step: usiz
     recipe.min_lr + (lr - recipe.min_lr) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
 }
 
+/// The weights file behind `--init`: a run directory's `best.bpk`, or the
+/// file itself.
+pub fn initial_weights(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join("best.bpk")
+    } else {
+        path.to_owned()
+    }
+}
+
 /// A training run in a directory.
 pub struct Trainer {
     pub config: TrainConfig,
@@ -594,6 +616,11 @@ impl Trainer {
                     path: self.dir.join("last-optim.bpk"),
                     message: e.to_string(),
                 })?;
+            (net, optim)
+        } else if let Some(init) = &cfg.init {
+            device.seed(cfg.seed);
+            let net = Network::load(spec, init, &device)?;
+            let optim = optimizer(&net, spec, &cfg.recipe);
             (net, optim)
         } else {
             device.seed(cfg.seed);

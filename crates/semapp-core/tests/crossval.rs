@@ -360,7 +360,17 @@ fn methods_name_their_objective() {
     let second = Method::parse("semapp2/poisson@seed1", 0.0).unwrap();
     assert_eq!(second.label(), "semapp2-tiny-poisson-seed1");
     assert_eq!(second.run_label(0), ens.run_label(1));
+    // Pretrained starts train their own runs, named after the weights' run.
+    let pre = Method::parse("semapp2/poisson+log-linear@init=runs/sim-pre", 0.0).unwrap();
+    assert_eq!(pre.label(), "semapp2-tiny-poisson-ll-init-sim-pre");
+    let same = Method::parse("semapp2/poisson+log-linear@init=runs/sim-pre/best.bpk", 0.0);
+    assert_eq!(
+        same.unwrap().run_label(1),
+        "semapp2-tiny-poisson-ll-init-sim-pre-seed1"
+    );
     for bad in [
+        "semapp2@init=",
+        "class-prior@init=runs/x",
         "semapp2@ens1",
         "semapp2@ens",
         "semapp2@tta2",

@@ -57,6 +57,7 @@ fn config(kind: ModelKind, preset: &str) -> TrainConfig {
         selection: Selection::ValLoss,
         val_stride: 8,
         loglinear: LogLinearConfig::default(),
+        init: None,
     }
 }
 
@@ -146,6 +147,61 @@ fn trained_model_predicts_whole_maps() {
         let diff = max_abs_diff(grids[0].data(), other[0].data());
         assert!(diff < 1e-6, "batch {batch}: max diff {diff}");
     }
+}
+
+/// A run started from another run's weights (`init`, e.g. pretrained on
+/// simulated cities) starts exactly there: at learning rate 0 it predicts
+/// what the other run predicts. Weights that are not there are refused
+/// before anything is written.
+#[test]
+fn run_started_from_weights_starts_from_them() {
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let pre = tmp.path().join("pre");
+    let mut cfg = config(ModelKind::Semapp2, "tiny");
+    cfg.recipe.epochs = 2;
+    Trainer::create(cfg.clone(), &pre, Device::flex())
+        .unwrap()
+        .run(&scenes, &Silent)
+        .unwrap();
+    let fine = tmp.path().join("fine");
+    let mut frozen = cfg.clone();
+    frozen.recipe.epochs = 1;
+    frozen.recipe.base_lr = 0.0;
+    frozen.recipe.min_lr = 0.0;
+    frozen.seed = 123;
+    frozen.init = Some(semapp_core::train::initial_weights(&pre));
+    Trainer::create(frozen.clone(), &fine, Device::flex())
+        .unwrap()
+        .run(&scenes, &Silent)
+        .unwrap();
+    let test = stripes("t", 1);
+    let windows = sliding_windows(32, 32, 16, 4).unwrap();
+    let predict = |dir: &std::path::Path| {
+        let p = Predictor::load(dir, false, Device::flex()).unwrap();
+        p.predict_map(&test.semantics, &windows, 8).unwrap().0
+    };
+    let (a, b) = (predict(&pre), predict(&fine));
+    assert_eq!(max_abs_diff(a[0].data(), b[0].data()), 0.0);
+    // From a random start instead, the same frozen run predicts otherwise.
+    let random = tmp.path().join("random");
+    frozen.init = None;
+    Trainer::create(frozen.clone(), &random, Device::flex())
+        .unwrap()
+        .run(&scenes, &Silent)
+        .unwrap();
+    assert!(max_abs_diff(a[0].data(), predict(&random)[0].data()) > 1e-4);
+    frozen.init = Some(tmp.path().join("nowhere").join("best.bpk"));
+    let err = Trainer::create(frozen, &tmp.path().join("x"), Device::flex())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("nowhere") && err.contains("not found"),
+        "{err}"
+    );
+    assert!(!tmp.path().join("x").exists());
 }
 
 /// Test-time augmentation over the 8 symmetries of the square makes a

@@ -58,6 +58,11 @@ pub struct TrainArgs {
     /// Continue a stopped run from its last finished epoch.
     #[arg(long, conflicts_with_all = ["data", "out"])]
     pub resume: Option<PathBuf>,
+    /// Start from these weights instead of a random initialisation: a run directory (its
+    /// best.bpk) or a .bpk file of the same model, e.g. one pretrained on simulated cities
+    /// (`semapp sim ... --import`, then `semapp train` there) to fine-tune on real maps.
+    #[arg(long, conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
     /// What the network learns: "paper" (MSE / BCE on [0, 1] outputs, the paper's), "poisson"
     /// (a log-intensity head and a loss whose optimum is the KL optimum; targets scaled to mean 1
     /// per map), or "poisson+class-prior" / "poisson+log-linear" (the network corrects that
@@ -543,6 +548,10 @@ pub fn train(args: TrainArgs) -> Result<()> {
         selection: args.flags.selection(),
         val_stride: (args.flags.crop_size / 4).max(1),
         loglinear: LogLinearConfig::default(),
+        init: args
+            .init
+            .as_deref()
+            .map(semapp_core::train::initial_weights),
     };
     println!(
         "{} ({}) on {}: train {:?}, validate {:?}{}",

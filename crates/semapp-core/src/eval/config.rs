@@ -40,6 +40,10 @@ pub enum Method {
         /// the same network, to measure the spread between seeds).
         #[serde(default)]
         seed_offset: usize,
+        /// Weights every fold's training starts from (`@init=RUN`: a run
+        /// directory or `.bpk`, e.g. pretrained on simulated cities).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        init: Option<String>,
     },
     /// Uniform prior over walkable cells.
     Uniform,
@@ -61,17 +65,20 @@ impl Method {
     /// every window under the 8 symmetries of the square and average),
     /// `@taper` (weight overlapping windows towards their centres), `@ensN`
     /// (N networks from consecutive seeds, their distributions averaged),
-    /// `@seedK` (seeds start at `seed + K`).
+    /// `@seedK` (seeds start at `seed + K`), `@init=RUN` (every training
+    /// starts from that run's `best.bpk` or that `.bpk` file).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
         let mut parts = spec.split('@');
         let spec = parts.next().unwrap_or_default();
         let mut stitching = Stitching::default();
         let mut members = 1;
         let mut seed_offset = 0;
+        let mut init = None;
         for option in parts {
             match option {
                 "tta" => stitching.symmetries = Symmetry::ALL.to_vec(),
                 "taper" => stitching.taper = true,
+                o if o.starts_with("init=") && o.len() > 5 => init = Some(o[5..].to_string()),
                 o => match (
                     o.strip_prefix("ens").map(str::parse::<usize>),
                     o.strip_prefix("seed").map(str::parse::<usize>),
@@ -81,7 +88,7 @@ impl Method {
                     _ => {
                         return Err(ParseMethodError(format!(
                             "unknown option \"@{o}\" in \"{spec}\": use @tta, @taper, @ensN \
-                             (N >= 2 networks) or @seedK"
+                             (N >= 2 networks), @seedK or @init=RUN"
                         )))
                     }
                 },
@@ -94,10 +101,13 @@ impl Method {
         let (name, preset) = spec.split_once(':').unwrap_or((spec, ""));
         match name {
             "uniform" | "class-prior" | "log-linear"
-                if stitching != Stitching::default() || members > 1 || seed_offset > 0 =>
+                if stitching != Stitching::default()
+                    || members > 1
+                    || seed_offset > 0
+                    || init.is_some() =>
             {
                 Err(ParseMethodError(format!(
-                    "{name} is not a network: @tta, @taper, @ensN and @seedK apply to networks only"
+                    "{name} is not a network: @tta, @taper, @ensN, @seedK and @init apply to networks only"
                 )))
             }
             "uniform" => Ok(Method::Uniform),
@@ -122,6 +132,7 @@ impl Method {
                     stitching,
                     members,
                     seed_offset,
+                    init,
                 })
             }
         }
@@ -139,9 +150,10 @@ impl Method {
                 mask_ratio,
                 objective,
                 seed_offset,
+                init,
                 ..
             } => (
-                network_label(*kind, preset, *mask_ratio, *objective),
+                network_label(*kind, preset, *mask_ratio, *objective) + &init_label(init),
                 *seed_offset,
             ),
             other => (other.label(), 0),
@@ -166,8 +178,10 @@ impl Method {
                 stitching,
                 members,
                 seed_offset,
+                init,
             } => {
                 let mut label = network_label(*kind, preset, *mask_ratio, *objective);
+                label.push_str(&init_label(init));
                 if !stitching.symmetries.is_empty() {
                     label.push_str("-tta");
                 }
@@ -184,6 +198,36 @@ impl Method {
             }
         }
     }
+}
+
+/// `-init-<run>` for a network started from a run's weights (the run
+/// directory's name, or the `.bpk` file's stem), else nothing.
+fn init_label(init: &Option<String>) -> String {
+    let Some(init) = init else {
+        return String::new();
+    };
+    let p = std::path::Path::new(init);
+    let name = if p.extension().is_some_and(|e| e == "bpk") {
+        match (p.file_stem(), p.parent().and_then(|d| d.file_name())) {
+            (Some(stem), Some(dir)) if stem == "best" => dir.to_string_lossy(),
+            (Some(stem), _) => stem.to_string_lossy(),
+            _ => p.to_string_lossy(),
+        }
+    } else {
+        p.file_name()
+            .map_or_else(|| p.to_string_lossy(), |n| n.to_string_lossy())
+    };
+    let name: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    format!("-init-{name}")
 }
 
 /// A network's name from what it is trained as (kind, preset, masking,

@@ -43,7 +43,9 @@ use crate::models::{ModelKind, ModelSpec};
 use crate::objective::{Objective, TargetScale};
 use crate::predict::{PredictError, Predictor};
 use crate::rendering::{render_comparison, render_heatmap, render_semantics};
-use crate::train::{RunState, Selection, TrainConfig, TrainError, TrainObserver, Trainer};
+use crate::train::{
+    initial_weights, RunState, Selection, TrainConfig, TrainError, TrainObserver, Trainer,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum CrossvalError {
@@ -326,6 +328,7 @@ fn run_fold_at(
                 stitching,
                 members,
                 seed_offset,
+                init,
             } => {
                 let spec = ModelSpec::new(
                     *kind,
@@ -343,7 +346,8 @@ fn run_fold_at(
                 for k in 0..*members {
                     let run_dir = fold_dir.join(method.run_label(k));
                     let seed = (seed_offset + k) as u64;
-                    let tc = network_config(cfg, &spec, *objective, &train, &val, seed);
+                    let init = init.as_deref().map(|p| initial_weights(Path::new(p)));
+                    let tc = network_config(cfg, &spec, *objective, &train, &val, seed, init);
                     let trainer = if run_dir.join("config.json").exists() {
                         Trainer::open(&run_dir, device.clone())?
                     } else {
@@ -427,6 +431,7 @@ fn network_config(
     train: &[String],
     val: &[String],
     k: u64,
+    init: Option<PathBuf>,
 ) -> TrainConfig {
     let tc = TrainConfig {
         model: spec.clone(),
@@ -453,6 +458,7 @@ fn network_config(
         },
         val_stride: cfg.stride,
         loglinear: cfg.loglinear.clone(),
+        init,
     };
     match objective {
         Objective::Paper => tc,

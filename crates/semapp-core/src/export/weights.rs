@@ -153,6 +153,7 @@ fn foreign_config(foreign: ForeignNetwork, file: &Path) -> TrainConfig {
         selection: Selection::ValLoss,
         val_stride: 16,
         loglinear: Default::default(),
+        init: None,
     }
 }
 
