@@ -4,6 +4,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --seeds [map|scene]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --versus mae-map METHOD
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --alone stops-map METHOD
 
 
 For each method: mean KL(P||Q) and information gain over the class prior
@@ -17,6 +18,8 @@ test-time symmetries and tapered stitching, and the class prior.
 With --versus FOLDER METHOD: per map (leave-one-scene-out for a FOLDER
 ending in "scene", else leave-one-map-out), METHOD of that
 folder's report beside semapp2 and the baselines, with exact Wilcoxon p.
+With --alone FOLDER METHOD: the same against that folder's baselines only
+(e.g. the network on stops).
 Standard library only.
 """
 import json
@@ -116,17 +119,19 @@ def signed_rank_p(diffs):
     return extreme / (1 << n)
 
 
-def other_network(root, folder, method):
+def other_network(root, folder, method, alone=False):
     """Per map: `method` of `folder` against semapp2 (seed 0, the 3-seed
-    ensemble) and the baselines of the same folds, with exact Wilcoxon p."""
-    theirs = load(root / folder)
-    ours = load(root / ("scene" if folder.endswith("scene") else "map"))
+    ensemble) and the baselines of the same folds, with exact Wilcoxon p;
+    `alone`: against the baselines of `folder` only (another target)."""
+    reports = [load(root / folder)]
+    others = [("class-prior", "class prior"), ("log-linear", "log-linear")]
+    if not alone:
+        reports.append(load(root / ("scene" if folder.endswith("scene") else "map")))
+        others = [(NET, "semapp2 seed 0"), (NET + "-ens3", "semapp2, 3 seeds")] + others
     kl = {}
-    for rep in (theirs, ours):
+    for rep in reports:
         for r in rep["per_map"]:
             kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
-    others = [(NET, "semapp2 seed 0"), (NET + "-ens3", "semapp2, 3 seeds"),
-              ("class-prior", "class prior"), ("log-linear", "log-linear")]
     print("| map | %s | %s |" % (method, " | ".join(n for _, n in others)))
     print("| --- |" + " --- |" * (len(others) + 1))
     for test in sorted(kl):
@@ -145,10 +150,11 @@ def other_network(root, folder, method):
 
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
-    if "--versus" in sys.argv:
-        folder, method = sys.argv[sys.argv.index("--versus") + 1:][:2]
-        other_network(root, folder, method)
-        return
+    for flag in ("--versus", "--alone"):
+        if flag in sys.argv:
+            folder, method = sys.argv[sys.argv.index(flag) + 1:][:2]
+            other_network(root, folder, method, alone=flag == "--alone")
+            return
     if "--seeds" in sys.argv:
         rest = sys.argv[sys.argv.index("--seeds") + 1:]
         proto = rest[0] if rest and rest[0] in ("map", "scene") else "map"
