@@ -707,11 +707,27 @@ pub struct DatasetWriter {
     staging: Option<tempfile::TempDir>,
     names: Vec<String>,
     overwrite: bool,
+    /// The dataset directory did not exist before: a writer dropped without
+    /// a commit removes it again, so a failed import leaves no directory.
+    created_root: bool,
+}
+
+impl Drop for DatasetWriter {
+    fn drop(&mut self) {
+        if let Some(staging) = self.staging.take() {
+            drop(staging);
+            if self.created_root {
+                // Only if empty: never anything someone else put there.
+                let _ = std::fs::remove_dir(&self.root);
+            }
+        }
+    }
 }
 
 impl DatasetWriter {
     /// A writer that refuses to replace existing scenes.
     pub fn create(root: &Path) -> Result<Self> {
+        let created_root = !root.exists();
         std::fs::create_dir_all(root).map_err(io(root))?;
         let staging = tempfile::Builder::new()
             .prefix(".staging-")
@@ -722,6 +738,7 @@ impl DatasetWriter {
             staging: Some(staging),
             names: Vec::new(),
             overwrite: false,
+            created_root,
         })
     }
 
@@ -968,6 +985,12 @@ pub(crate) mod tests {
         assert!(err.to_string().contains("occupancy is 2x2"), "{err}");
         drop(w);
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        // A dataset directory the writer made is gone again.
+        let new = dir.path().join("new");
+        let mut w = DatasetWriter::create(&new).unwrap();
+        assert!(w.add(&bad).is_err());
+        drop(w);
+        assert!(!new.exists());
     }
 
     #[test]

@@ -295,7 +295,7 @@ fn simulated_files_import_through_the_map_importer() {
 
 /// Importing straight into a dataset, the semantics written band by band,
 /// gives the files of the in-memory import byte for byte; an import that
-/// fails leaves the dataset as it was.
+/// fails leaves nothing behind.
 #[test]
 fn streamed_import_writes_the_in_memory_import_files() {
     let mut cfg = small_config(5);
@@ -343,5 +343,5 @@ fn streamed_import_writes_the_in_memory_import_files() {
     let err = import_simulation_into(&dir, &opts, &mut w).unwrap_err();
     assert!(err.to_string().contains("city-001"), "{err}");
     drop(w);
-    assert_eq!(std::fs::read_dir(&failed).unwrap().count(), 0);
+    assert!(!failed.exists(), "the dataset directory it made is gone");
 }
