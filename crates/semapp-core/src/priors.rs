@@ -365,8 +365,12 @@ impl PriorsBuilder {
                 let stop = stopped[i] && stopped[i + 1];
                 traverse_segment(p, q, w, h, |c, r, frac| {
                     let k = r * w + c;
-                    visited.push(k);
-                    if stop {
+                    // Consecutive visits are mostly the same cell: keep the
+                    // list (sorted below) short.
+                    if visited.last() != Some(&k) {
+                        visited.push(k);
+                    }
+                    if stop && stopped_at.last() != Some(&k) {
                         stopped_at.push(k);
                     }
                     dwell[k] += frac * dt;
@@ -377,8 +381,10 @@ impl PriorsBuilder {
                 let (c, r) = (p.0.floor(), p.1.floor());
                 if c >= 0.0 && r >= 0.0 && (c as usize) < w && (r as usize) < h {
                     let k = r as usize * w + c as usize;
-                    visited.push(k);
-                    if stopped[i] {
+                    if visited.last() != Some(&k) {
+                        visited.push(k);
+                    }
+                    if stopped[i] && stopped_at.last() != Some(&k) {
                         stopped_at.push(k);
                     }
                 }

@@ -140,12 +140,22 @@ pub fn read_track_csv(path: &Path) -> Result<TrackSet> {
 /// id, each sorted by time.
 pub fn read_tracks(path: &Path, format: &TrackFormat) -> Result<TrackSet> {
     let mut rows: HashMap<u64, Track> = HashMap::new();
-    for_each_row(path, format, |id, label, sample, _| {
-        rows.entry(id)
-            .or_insert_with(|| new_track(id, label))
-            .samples
-            .push(sample);
+    // The track of the last row stays out of the map: rows of one track
+    // usually follow each other, so most rows need no lookup.
+    let mut current: Option<Track> = None;
+    for_each_row(path, format, |id, label, sample, _| match &mut current {
+        Some(t) if t.id == id => t.samples.push(sample),
+        _ => {
+            let mut t = rows.remove(&id).unwrap_or_else(|| new_track(id, label));
+            t.samples.push(sample);
+            if let Some(done) = current.replace(t) {
+                rows.insert(done.id, done);
+            }
+        }
     })?;
+    if let Some(done) = current {
+        rows.insert(done.id, done);
+    }
     Ok(TrackSet::from_rows(rows))
 }
 
@@ -336,6 +346,7 @@ fn trim_ascii(b: &[u8]) -> &[u8] {
     &b[start..end]
 }
 
+#[inline]
 fn parse_int(field: &[u8], what: &str) -> std::result::Result<i64, String> {
     let (neg, digits) = match field.first() {
         Some(b'-') => (true, &field[1..]),
@@ -360,6 +371,7 @@ fn parse_int(field: &[u8], what: &str) -> std::result::Result<i64, String> {
     Ok(if neg { -v } else { v })
 }
 
+#[inline]
 fn parse_sdd_row(line: &[u8]) -> std::result::Result<SddRow<'_>, String> {
     let mut it = line
         .split(|c| *c == b' ' || *c == b'\t')
