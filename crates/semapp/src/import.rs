@@ -306,10 +306,8 @@ pub fn run(cmd: ImportCommand) -> Result<()> {
             // The map's semantics go to disk band by band: a city-sized
             // map never holds its class fractions in memory.
             let parts = write_dataset_with(&common.out, common.overwrite, |w| {
-                w.add_streamed(&src.name.clone(), |sink| {
-                    import_map_streamed(&src, &opts, sink)
-                })
-                .with_context(|| format!("importing map {}", src.map.display()))
+                w.add_streamed(&src.name, |sink| import_map_streamed(&src, &opts, sink))
+                    .with_context(|| format!("importing map {}", src.map.display()))
             })?;
             let with_gt = parts.occupancy.is_some() as usize;
             return report_written(1, with_gt, &common.out);
