@@ -5,8 +5,9 @@
     python3 docs/tables.py --check   # exit 1 if README.md is not what the results say (CI)
 
 The results table comes from the leave-one-map-out and leave-one-scene-out
-reports of docs/results/sdd13-context/ (new recipe and baselines, and
-MAE-semapp2 with the new recipe from its mae-map/ and mae-scene/ folders) and the
+reports of docs/results/sdd13-context/ (new recipe and baselines, the same
+with route flow from routes-map/ and routes-scene/, and MAE-semapp2 with the
+new recipe from its mae-map/ and mae-scene/ folders) and the
 paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-map-out
 only); the benchmark table from bench/results/latest.json. Each goes between
 its `<!-- name:begin -->` and `<!-- name:end -->` markers. Standard library only.
@@ -31,6 +32,13 @@ NAMES = {
     "semapp2-tiny": "semapp2 tiny, the paper's loss (MSE), 5 epochs",
     "mae-semapp2-tiny-m75": "MAE-semapp2 tiny (75 % masked), the paper's loss, 5 epochs",
     "semapp-cnn31": "CNN-31, the paper's loss (BCE), 2 epochs",
+}
+
+# The same labels in routes-map/ and routes-scene/, where the log-linear
+# model (and so the network's prior) also has the route-flow feature.
+ROUTES = {
+    "log-linear": "log-linear model with route flow (`--loglinear-routes`)",
+    "semapp2-tiny-poisson-ll": "semapp2 tiny, Poisson loss, correcting the route-flow log-linear model",
 }
 
 
@@ -89,6 +97,11 @@ def results_table():
     order = [m for m in NAMES if m in methods(lomo)]
     for m in order:
         rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(lomo, m) + cell(loso, m)) + " |")
+    routes, routes_scene = (load(CONTEXT / "routes-map/report.json"),
+                            load(CONTEXT / "routes-scene/report.json"))
+    for m in ROUTES:
+        if any(r is not None and m in methods(r) for r in (routes, routes_scene)):
+            rows.append("| " + " | ".join([ROUTES[m]] + cell(routes, m) + cell(routes_scene, m)) + " |")
     # Other networks with the new recipe, run leave-one-map-out on their own.
     mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")
     for m in methods(mae) if mae is not None else []:

@@ -4,7 +4,7 @@ mod common;
 
 use burn::prelude::Device;
 use common::stripes;
-use semapp_core::baselines::LogLinearConfig;
+use semapp_core::baselines::{LogLinearConfig, RouteConfig};
 use semapp_core::crops::{CropSampler, Symmetry};
 use semapp_core::dataset::Target;
 use semapp_core::eval::crossval::{
@@ -228,6 +228,8 @@ fn test_map_ground_truth_never_reaches_a_prediction() {
     cfg.folds = vec!["a".into()];
     cfg.vit_recipe.epochs = 1;
     cfg.cnn_recipe.epochs = 1;
+    // Route features fit one more class prior in the fold: it must not see "a" either.
+    cfg.loglinear.routes = Some(RouteConfig::default());
     let scenes = vec![
         stripes("a", 0),
         stripes("b", 3),

@@ -7,7 +7,7 @@ use anyhow::{bail, Result};
 use clap::{Args, Subcommand};
 
 use crate::train::{list, BarObserver};
-use semapp_core::baselines::LogLinearConfig;
+use semapp_core::baselines::{LogLinearConfig, RouteConfig};
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::eval::crossval::{
     merge_report, run_crossval, run_fold, CrossvalConfig, CrossvalObserver, GroundDistanceName,
@@ -119,6 +119,15 @@ pub struct CrossvalArgs {
     /// instead of starting from a uniform map.
     #[arg(long)]
     pub loglinear_on_class_prior: bool,
+    /// The log-linear baseline (and the networks' log-linear prior) also knows where the
+    /// cheapest routes between each map's border and its entrances run, along the class
+    /// prior's density (the flow averaged over 1.6 m; a few seconds per fold).
+    #[arg(long)]
+    pub loglinear_routes: bool,
+    /// With --loglinear-routes: radii (m) over which the route flow is averaged, one feature
+    /// each, comma-separated (default: the route defaults).
+    #[arg(long, requires = "loglinear_routes")]
+    pub loglinear_route_radii: Option<String>,
 }
 
 impl CrossvalObserver for BarObserver {
@@ -246,24 +255,44 @@ fn ablation(a: &AblationArgs) -> Result<()> {
     Ok(())
 }
 
-fn loglinear_config(a: &CrossvalArgs) -> Result<LogLinearConfig> {
-    let radii_m = list(&a.loglinear_radii)
+/// Comma-separated positive radii in metres (flag `flag`).
+fn radii(spec: &str, flag: &str) -> Result<Vec<f64>> {
+    list(spec)
         .iter()
         .map(|r| match r.parse::<f64>() {
             Ok(v) if v > 0.0 && v.is_finite() => Ok(v),
-            _ => bail!("--loglinear-radii {r}: each radius must be a positive number of metres"),
+            _ => bail!("{flag} {r}: each radius must be a positive number of metres"),
         })
-        .collect::<Result<Vec<_>>>()?;
+        .collect()
+}
+
+fn loglinear_config(a: &CrossvalArgs) -> Result<LogLinearConfig> {
+    let radii_m = radii(&a.loglinear_radii, "--loglinear-radii")?;
     if !(a.loglinear_l2 > 0.0 && a.loglinear_l2.is_finite()) {
         bail!(
             "--loglinear-l2 {}: must be positive (the features are collinear without it)",
             a.loglinear_l2
         );
     }
+    let routes = match (&a.loglinear_routes, &a.loglinear_route_radii) {
+        (false, _) => None,
+        (true, None) => Some(RouteConfig::default()),
+        (true, Some(spec)) => {
+            let radii_m = radii(spec, "--loglinear-route-radii")?;
+            if radii_m.is_empty() {
+                bail!("--loglinear-route-radii: give at least one radius (m)");
+            }
+            Some(RouteConfig {
+                radii_m,
+                ..RouteConfig::default()
+            })
+        }
+    };
     Ok(LogLinearConfig {
         radii_m,
         l2: a.loglinear_l2,
         on_class_prior: a.loglinear_on_class_prior,
+        routes,
         ..LogLinearConfig::default()
     })
 }

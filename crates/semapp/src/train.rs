@@ -9,7 +9,7 @@ use indicatif::ProgressBar;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
-use semapp_core::baselines::LogLinearConfig;
+use semapp_core::baselines::{LogLinearConfig, PriorKind, RouteConfig};
 use semapp_core::crops::{CropSampler, Symmetry};
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::models::{device_by_name, ModelKind, ModelSpec};
@@ -69,6 +69,11 @@ pub struct TrainArgs {
     /// baseline's log-intensity, fitted on the training maps; untrained, it is the baseline).
     #[arg(long, default_value = "paper")]
     pub objective: Objective,
+    /// With --objective poisson+log-linear: the log-linear prior also knows where the cheapest
+    /// routes between the map's border and its entrances run (route-flow features; whole-map
+    /// prediction only, not --tiled).
+    #[arg(long)]
+    pub routes: bool,
     #[command(flatten)]
     pub flags: TrainingFlags,
 }
@@ -448,6 +453,12 @@ pub fn train(args: TrainArgs) -> Result<()> {
     };
     let kind = args.model.kind();
     let preset = PresetArg::for_model(args.preset, kind)?;
+    if args.routes && args.objective.prior() != Some(PriorKind::LogLinear) {
+        bail!(
+            "--routes adds route features to the log-linear prior: use it with \
+             --objective poisson+log-linear"
+        );
+    }
     let targets = args.target.clone();
     let scenes = read_scenes(data)?;
     let with_gt: Vec<&Scene> = scenes
@@ -547,7 +558,10 @@ pub fn train(args: TrainArgs) -> Result<()> {
         objective,
         selection: args.flags.selection(),
         val_stride: (args.flags.crop_size / 4).max(1),
-        loglinear: LogLinearConfig::default(),
+        loglinear: LogLinearConfig {
+            routes: args.routes.then(RouteConfig::default),
+            ..LogLinearConfig::default()
+        },
         init: args
             .init
             .as_deref()

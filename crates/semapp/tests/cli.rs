@@ -588,6 +588,15 @@ fn bad_training_settings_are_refused_before_any_work() {
         text(&o)
     );
     assert!(!out.exists());
+    // Route features belong to the log-linear prior.
+    let o = semapp(&["train", "--data", s(&data), "--out", s(&out), "--routes"]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("--objective poisson+log-linear"),
+        "{}",
+        text(&o)
+    );
+    assert!(!out.exists());
     // --device and --threads are global: before or after the subcommand.
     let o = semapp(&[
         "--device",

@@ -31,6 +31,11 @@ impl NetworkPrior {
         cell_m: f64,
     ) -> Result<BandedPrior<'a>, BaselineError> {
         let (_, w, h) = rows.shape();
+        if let NetworkPrior::LogLinear(ll) = self {
+            if ll.config.routes.is_some() {
+                return Err(BaselineError::RoutesNeedWholeMap);
+            }
+        }
         let base = match self {
             NetworkPrior::ClassPrior(p) => Some(p),
             NetworkPrior::LogLinear(p) => p.base.as_ref(),

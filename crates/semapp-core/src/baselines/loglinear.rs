@@ -30,6 +30,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::routes::{entrance_plane, route_features, route_flow, RouteConfig};
 use super::{BaselineError, ClassPrior, PRIOR_FLOOR};
 use crate::dataset::{Scene, Target};
 use crate::grid::{Grid, Layers};
@@ -47,6 +48,10 @@ pub struct LogLinearConfig {
     /// Correct the class prior (fitted on the same maps) instead of a uniform start.
     #[serde(default)]
     pub on_class_prior: bool,
+    /// Route-flow features besides the class fractions ([`super::routes`]),
+    /// from the class prior of occupancy fitted on the same maps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub routes: Option<RouteConfig>,
 }
 
 impl Default for LogLinearConfig {
@@ -56,6 +61,7 @@ impl Default for LogLinearConfig {
             l2: 1.0,
             max_iter: 50,
             on_class_prior: false,
+            routes: None,
         }
     }
 }
@@ -78,6 +84,9 @@ pub struct LogLinear {
     /// The class prior the model corrects (`on_class_prior`, distributions only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub base: Option<ClassPrior>,
+    /// The occupancy class prior whose density the routes follow (with `config.routes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub route_prior: Option<ClassPrior>,
     /// Newton iterations used, and the final objective.
     pub iterations: usize,
     pub objective: f64,
@@ -110,9 +119,40 @@ pub fn features(semantics: &Layers, cell_m: f64, radii_m: &[f64]) -> (Vec<f32>, 
     (x, nf)
 }
 
+/// The features of every cell of `scene`: [`features`], then, with
+/// `config.routes`, the route features of the flow along `route_prior`'s
+/// density appended to each row.
+fn scene_features(
+    config: &LogLinearConfig,
+    route_prior: Option<&ClassPrior>,
+    scene: &Scene,
+) -> Result<(Vec<f32>, usize), BaselineError> {
+    let (x, nf) = features(&scene.semantics, scene.meta.cell_m, &config.radii_m);
+    let (Some(routes), Some(prior)) = (&config.routes, route_prior) else {
+        return Ok((x, nf));
+    };
+    let (w, h, cell_m) = (scene.meta.width, scene.meta.height, scene.meta.cell_m);
+    let density: Vec<f64> = prior
+        .unnormalised(&scene.semantics)
+        .into_iter()
+        .map(f64::from)
+        .collect();
+    let entrance = entrance_plane(&scene.semantics, &scene.meta.class_set);
+    let flow = route_flow(&density, entrance, w, h, cell_m, routes)
+        .ok_or_else(|| BaselineError::EmptyPrior(scene.meta.name.clone()))?;
+    let extra = route_features(&flow, w, h, cell_m, &routes.radii_m);
+    let nr = routes.radii_m.len();
+    let mut out = Vec::with_capacity(x.len() + extra.len());
+    for (row, more) in x.chunks(nf).zip(extra.chunks(nr)) {
+        out.extend_from_slice(row);
+        out.extend_from_slice(more);
+    }
+    Ok((out, nf + nr))
+}
+
 /// The summed-area table of a `w x h` plane into `sat` (`(w + 1) x (h + 1)`,
 /// first row and column 0): any box's sum in four lookups.
-fn fill_summed_area(plane: &[f32], w: usize, h: usize, sat: &mut [f64]) {
+pub(super) fn fill_summed_area(plane: &[f32], w: usize, h: usize, sat: &mut [f64]) {
     for r in 0..h {
         let mut row = 0f64;
         for k in 0..w {
@@ -124,7 +164,7 @@ fn fill_summed_area(plane: &[f32], w: usize, h: usize, sat: &mut [f64]) {
 
 /// The mean over the part of the square of radius `rad` around cell
 /// (`r`, `k`) that lies inside the `w x h` plane of summed-area table `sat`.
-fn box_mean(sat: &[f64], w: usize, h: usize, r: usize, k: usize, rad: usize) -> f32 {
+pub(super) fn box_mean(sat: &[f64], w: usize, h: usize, r: usize, k: usize, rad: usize) -> f32 {
     let (r0, r1) = (r.saturating_sub(rad), (r + rad + 1).min(h));
     let (k0, k1) = (k.saturating_sub(rad), (k + rad + 1).min(w));
     let s = sat[r1 * (w + 1) + k1] - sat[r0 * (w + 1) + k1] - sat[r1 * (w + 1) + k0]
@@ -133,7 +173,7 @@ fn box_mean(sat: &[f64], w: usize, h: usize, r: usize, k: usize, rad: usize) -> 
 }
 
 /// A box radius in whole cells (at least one).
-fn radius_cells(radius_m: f64, cell_m: f64) -> usize {
+pub(super) fn radius_cells(radius_m: f64, cell_m: f64) -> usize {
     ((radius_m / cell_m).round() as usize).max(1)
 }
 
@@ -185,10 +225,14 @@ impl LogLinear {
                 ));
             }
         }
+        let route_prior = match config.routes {
+            Some(_) => Some(ClassPrior::fit(train, Target::Occupancy)?),
+            None => None,
+        };
         let feats: Vec<(Vec<f32>, usize)> = raw
             .par_iter()
-            .map(|(s, _)| features(&s.semantics, s.meta.cell_m, &config.radii_m))
-            .collect();
+            .map(|(s, _)| scene_features(config, route_prior.as_ref(), s))
+            .collect::<Result<_, _>>()?;
         let nf = feats[0].1;
         // Standardise over all training cells.
         let (mut sum, mut sq, mut n) = (vec![0f64; nf], vec![0f64; nf], 0usize);
@@ -269,6 +313,7 @@ impl LogLinear {
             weights,
             intercept,
             base,
+            route_prior,
             iterations,
             objective,
         })
@@ -277,7 +322,7 @@ impl LogLinear {
     /// `θ · x` per cell of `scene` (plus the intercept and the base's offset).
     fn linear(&self, scene: &Scene) -> Result<Vec<f64>, BaselineError> {
         let offset = base_offset(self.base.as_ref(), scene)?;
-        let (x, nf) = features(&scene.semantics, scene.meta.cell_m, &self.config.radii_m);
+        let (x, nf) = scene_features(&self.config, self.route_prior.as_ref(), scene)?;
         let x = standardise(&x, nf, &self.mean, &self.std);
         Ok(x.chunks(nf)
             .map(|row| {
@@ -688,6 +733,7 @@ mod tests {
             l2,
             max_iter: 100,
             on_class_prior: false,
+            routes: None,
         }
     }
 
@@ -704,6 +750,42 @@ mod tests {
         let q = ll.predict(&s).unwrap();
         let kl = crate::metrics::kl_divergence(gt.data(), q.data(), w, h, 1e-12).unwrap();
         assert!(kl.abs() < 1e-6, "KL at the optimum {kl}");
+    }
+
+    /// On a map of pavement alone the classes say nothing, but the routes
+    /// between its border cells do: a truth that follows the route feature
+    /// is out of reach without it and recovered with it.
+    #[test]
+    fn route_features_explain_a_truth_the_classes_cannot() {
+        let (w, h) = (16, 12);
+        let mut sem = Layers::zeros(5, w, h);
+        sem.channel_mut(0).fill(1.0);
+        let routes = RouteConfig {
+            radii_m: vec![0.8],
+            ..RouteConfig::default()
+        };
+        let flow = route_flow(&vec![1.0; w * h], None, w, h, 0.4, &routes).unwrap();
+        let x = route_features(&flow, w, h, 0.4, &routes.radii_m);
+        let mut gt = Grid::from_vec(w, h, x.iter().map(|v| (4.0 * v).exp()).collect()).unwrap();
+        gt.normalize_sum();
+        let s = scene("a", sem, gt.clone(), Target::Occupancy);
+        let kl = |cfg: &LogLinearConfig| {
+            let ll = LogLinear::fit(&[&s], Target::Occupancy, cfg).unwrap();
+            assert_eq!(
+                ll.weights.len(),
+                5 + cfg.routes.as_ref().map_or(0, |r| r.radii_m.len())
+            );
+            let q = ll.predict(&s).unwrap();
+            assert!((q.sum() - 1.0).abs() < 1e-5);
+            crate::metrics::kl_divergence(gt.data(), q.data(), w, h, 1e-12).unwrap()
+        };
+        let without = kl(&unpenalised(1e-8));
+        let with = kl(&LogLinearConfig {
+            routes: Some(routes.clone()),
+            ..unpenalised(1e-8)
+        });
+        assert!(without > 0.05, "the classes alone cannot fit it: {without}");
+        assert!(with.abs() < 1e-6, "the route feature recovers it: {with}");
     }
 
     #[test]

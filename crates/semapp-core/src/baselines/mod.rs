@@ -4,8 +4,10 @@
 //! networks can also start from one of them ([`NetworkPrior`]).
 
 pub mod loglinear;
+pub mod routes;
 
 pub use loglinear::{LogLinear, LogLinearConfig};
+pub use routes::RouteConfig;
 
 mod banded;
 
@@ -26,6 +28,11 @@ pub enum BaselineError {
     ClassSetMismatch(String, String),
     #[error("the class prior is zero everywhere on scene \"{0}\"")]
     EmptyPrior(String),
+    #[error(
+        "the log-linear prior's route features are computed over the whole map at once, so a \
+         network using them cannot predict a map in tiles (--tiled, or any map above 2^22 cells)"
+    )]
+    RoutesNeedWholeMap,
     #[error(transparent)]
     Read(#[from] crate::dataset::DatasetError),
 }
@@ -226,7 +233,7 @@ pub const PRIOR_FLOOR: f64 = 1e-4;
 #[serde(rename_all = "snake_case", tag = "type")]
 pub enum NetworkPrior {
     ClassPrior(ClassPrior),
-    LogLinear(LogLinear),
+    LogLinear(Box<LogLinear>),
 }
 
 impl NetworkPrior {
@@ -240,7 +247,7 @@ impl NetworkPrior {
         Ok(match kind {
             PriorKind::ClassPrior => NetworkPrior::ClassPrior(ClassPrior::fit(train, target)?),
             PriorKind::LogLinear => {
-                NetworkPrior::LogLinear(LogLinear::fit(train, target, loglinear)?)
+                NetworkPrior::LogLinear(Box::new(LogLinear::fit(train, target, loglinear)?))
             }
         })
     }
