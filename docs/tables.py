@@ -95,13 +95,20 @@ def results_table():
     # The baselines first, then the networks the README names (the seed
     # and stitching variants are in the experiment's own README).
     order = [m for m in NAMES if m in methods(lomo)]
-    for m in order:
-        rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(lomo, m) + cell(loso, m)) + " |")
     routes, routes_scene = (load(CONTEXT / "routes-map/report.json"),
                             load(CONTEXT / "routes-scene/report.json"))
-    for m in ROUTES:
+
+    def routes_row(m):
         if any(r is not None and m in methods(r) for r in (routes, routes_scene)):
             rows.append("| " + " | ".join([ROUTES[m]] + cell(routes, m) + cell(routes_scene, m)) + " |")
+
+    for m in order:
+        rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(lomo, m) + cell(loso, m)) + " |")
+        if m == "log-linear":
+            routes_row(m)  # the baselines stay together
+    for m in ROUTES:
+        if m != "log-linear":
+            routes_row(m)
     # Other networks with the new recipe, run leave-one-map-out on their own.
     mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")
     for m in methods(mae) if mae is not None else []:

@@ -15,7 +15,9 @@ use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use semapp_core::baselines::{uniform_walkable_prior, ClassPrior, LogLinear, LogLinearConfig};
+use semapp_core::baselines::{
+    uniform_walkable_prior, ClassPrior, LogLinear, LogLinearConfig, RouteConfig,
+};
 use semapp_core::crops::{sliding_windows, Symmetry};
 use semapp_core::dataset::{write_scene, Provenance, Scene, SceneMeta, Target};
 use semapp_core::grid::{Grid, Layers};
@@ -404,21 +406,23 @@ fn class_prior<'py>(
 }
 
 /// The log-linear model of multi-scale class context fitted on `train`
-/// (maximum likelihood, semapp's default features and penalty), for `test`.
+/// (maximum likelihood, semapp's default features and penalty), for `test`;
+/// `routes=True` adds the route-flow feature (where the cheapest routes
+/// between the map's border and its entrances run).
 #[pyfunction]
-#[pyo3(signature = (train, test, target = "occupancy"))]
+#[pyo3(signature = (train, test, target = "occupancy", routes = false))]
 fn log_linear<'py>(
     py: Python<'py>,
     train: Vec<PyRef<'py, PyScene>>,
     test: &PyScene,
     target: &str,
+    routes: bool,
 ) -> PyResult<Bound<'py, PyArray2<f32>>> {
-    let fitted = LogLinear::fit(
-        &refs(&train),
-        self::target(target)?,
-        &LogLinearConfig::default(),
-    )
-    .map_err(err)?;
+    let config = LogLinearConfig {
+        routes: routes.then(RouteConfig::default),
+        ..LogLinearConfig::default()
+    };
+    let fitted = LogLinear::fit(&refs(&train), self::target(target)?, &config).map_err(err)?;
     grid_out(py, &fitted.predict(&test.inner).map_err(err)?)
 }
 

@@ -95,8 +95,10 @@ def test_predictions_equal_the_cli_and_accept_numpy_semantics(example, tmp_path)
 
 def test_baselines_and_errors(example):
     scene = semapp.read_scene(example / "dataset" / "tiny-courtyard")
-    for q in [semapp.class_prior([scene], scene), semapp.log_linear([scene], scene)]:
+    plain, routes = semapp.log_linear([scene], scene), semapp.log_linear([scene], scene, routes=True)
+    for q in [semapp.class_prior([scene], scene), plain, routes]:
         assert q.shape == (75, 100) and q.sum() == pytest.approx(1.0, abs=1e-4)
+    assert np.abs(routes - plain).max() > 0, "the route feature changes the fit"
     with pytest.raises(semapp.SemappError, match="3 x 2 cells"):
         semapp.kl(np.ones((2, 3)), np.ones((3, 3)))
     with pytest.raises(semapp.SemappError, match="scene.toml"):

@@ -5,6 +5,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --seeds [map|scene]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --versus mae-map METHOD
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --alone stops-map METHOD
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --routes map|scene
 
 
 For each method: mean KL(P||Q) and information gain over the class prior
@@ -20,6 +21,10 @@ ending in "scene", else leave-one-map-out), METHOD of that
 folder's report beside semapp2 and the baselines, with exact Wilcoxon p.
 With --alone FOLDER METHOD: the same against that folder's baselines only
 (e.g. the network on stops).
+With --routes map|scene: per map, routes-map/ (or routes-scene/), where
+the log-linear model has the route-flow feature: its network and its
+log-linear model beside the class prior and, from map/ (scene/), the
+log-linear model without routes and semapp2 on it (seed 0, 3 seeds).
 Standard library only.
 """
 import json
@@ -148,8 +153,49 @@ def other_network(root, folder, method, alone=False):
     print("| %s better on | | %s |" % (method, " | ".join(wins)))
 
 
+def routes(root, proto):
+    """Per map: the routes folder's network and log-linear model against
+    the class prior and the same protocol's results without routes."""
+    new, old = load(root / ("routes-" + proto)), load(root / proto)
+    cols = [
+        (new, NET, "network, routes"),
+        (new, "log-linear", "log-linear, routes"),
+        (new, "class-prior", "class prior"),
+        (old, "log-linear", "log-linear"),
+        (old, NET, "network seed 0"),
+        (old, NET + "-ens3", "network, 3 seeds"),
+    ]
+    kl = {}
+    for i, (rep, m, _) in enumerate(cols):
+        for r in rep["per_map"]:
+            if r["method"] == m:
+                kl.setdefault(r["test"], {})[i] = r["metrics"]["kl"]
+    maps = sorted(t for t in kl if len(kl[t]) == len(cols))
+    print("| map | %s |" % " | ".join(n for _, _, n in cols))
+    print("| --- |" + " --- |" * len(cols))
+    for t in maps:
+        print("| %s | %s |" % (t.replace("stanford_", ""),
+                               " | ".join("%.3f" % kl[t][i] for i in range(len(cols)))))
+    mean = lambda xs: sum(xs) / len(xs)
+    print("| mean | %s |" % " | ".join("%.3f" % mean([kl[t][i] for t in maps])
+                                       for i in range(len(cols))))
+    for a in (0, 1):
+        row = []
+        for i in range(len(cols)):
+            if i <= a:
+                row.append("")
+                continue
+            d = [kl[t][i] - kl[t][a] for t in maps]
+            row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
+        print("| %s better on | %s |" % (cols[a][2], " | ".join(row)))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--routes" in sys.argv:
+        rest = sys.argv[sys.argv.index("--routes") + 1:]
+        routes(root, rest[0] if rest and rest[0] in ("map", "scene") else "map")
+        return
     for flag in ("--versus", "--alone"):
         if flag in sys.argv:
             folder, method = sys.argv[sys.argv.index(flag) + 1:][:2]

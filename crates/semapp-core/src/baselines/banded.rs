@@ -254,4 +254,25 @@ mod tests {
             }
         }
     }
+
+    /// Route features need the whole map: a banded prior with them is
+    /// refused, not computed band by band into something else.
+    #[test]
+    fn a_prior_with_routes_is_never_banded() {
+        let train = [scene("a", 3, 23, 19), scene("b", 5, 17, 21)];
+        let refs: Vec<&Scene> = train.iter().collect();
+        let test = scene("t", 11, 29, 31);
+        let config = LogLinearConfig {
+            routes: Some(crate::baselines::RouteConfig::default()),
+            ..LogLinearConfig::default()
+        };
+        let prior =
+            NetworkPrior::fit(PriorKind::LogLinear, &refs, Target::Occupancy, &config).unwrap();
+        assert!(prior.log_intensity(&test).is_ok(), "the whole map is fine");
+        let mut rows = &test.semantics;
+        assert!(matches!(
+            prior.banded(&mut rows, test.meta.cell_m),
+            Err(BaselineError::RoutesNeedWholeMap)
+        ));
+    }
 }

@@ -23,6 +23,11 @@
 //! class prior, and the penalty shrinks the model towards it rather than
 //! towards the uniform distribution.
 //!
+//! With `routes`, each cell also has route-flow features ([`super::routes`]):
+//! whether the cheapest routes between the map's border and its entrances
+//! pass it, along the density of an occupancy class prior fitted on the
+//! same training maps.
+//!
 //! For speed (not a distribution) the same features feed a ridge
 //! regression of the speed on the cells where someone passed, with an
 //! unpenalised intercept, each map weighing alike.

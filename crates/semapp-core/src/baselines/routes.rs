@@ -404,6 +404,21 @@ mod tests {
         assert!(e.len() <= 20 && e.len() >= 10, "{}", e.len());
     }
 
+    /// The flow is summed in a fixed order: the same bits on any number of threads.
+    #[test]
+    fn flow_does_not_depend_on_the_thread_count() {
+        let (w, h) = (23, 17);
+        let d: Vec<f64> = (0..w * h).map(|i| 0.1 + ((i * 37) % 11) as f64).collect();
+        let cfg = config();
+        let many = route_flow(&d, None, w, h, 1.0, &cfg).unwrap();
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| route_flow(&d, None, w, h, 1.0, &cfg).unwrap());
+        assert_eq!(many, one);
+    }
+
     #[test]
     fn an_empty_density_has_no_flow() {
         assert!(route_flow(&[0.0; 4], None, 2, 2, 1.0, &config()).is_none());
