@@ -125,7 +125,7 @@ pub struct CrossvalArgs {
     #[arg(long)]
     pub loglinear_routes: bool,
     /// With --loglinear-routes: radii (m) over which the route flow is averaged, one feature
-    /// each, comma-separated (default: the route defaults).
+    /// each, comma-separated (default 1.6).
     #[arg(long, requires = "loglinear_routes")]
     pub loglinear_route_radii: Option<String>,
 }

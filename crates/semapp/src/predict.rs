@@ -1,7 +1,7 @@
 //! `semapp predict`: whole-map priors from a trained run, in memory or, for
 //! maps of any size, in strips streamed to disk.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -238,9 +238,32 @@ fn predict_tiled(
     cell_m: f64,
     rows: &mut dyn SemanticRows,
 ) -> Result<()> {
+    in_output_dir(&args.out, || {
+        write_tiled(args, predictor, name, cell_m, rows)
+    })
+}
+
+/// Runs `write` with directory `out` made; if `write` fails and `out` did
+/// not exist before, nothing of it stays behind, not even the directory.
+fn in_output_dir(out: &Path, write: impl FnOnce() -> Result<()>) -> Result<()> {
+    let created = !out.exists();
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let result = write();
+    if result.is_err() && created {
+        let _ = std::fs::remove_dir_all(out);
+    }
+    result
+}
+
+/// [`predict_tiled`]'s work, in an existing output directory.
+fn write_tiled(
+    args: &PredictArgs,
+    predictor: &Predictor,
+    name: &str,
+    cell_m: f64,
+    rows: &mut dyn SemanticRows,
+) -> Result<()> {
     let (_, w, h) = rows.shape();
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
     let outputs: Vec<PathBuf> = predictor
         .spec
         .targets

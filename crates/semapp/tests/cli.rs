@@ -328,6 +328,42 @@ fn train_predict_and_crossval_on_the_example_map() {
         .zip(&whole)
         .all(|(a, b)| (a - b).abs() <= 1e-5 * peak));
     assert!(!tmp.path().join("pred-tiled/left_occupancy.png").exists());
+    // A prior with route features predicts whole maps; in tiles it is
+    // refused before anything is written.
+    let routes = tmp.path().join("run-routes");
+    let mut args = vec![
+        "train",
+        "--data",
+        s(&ds),
+        "--objective",
+        "poisson+log-linear",
+        "--routes",
+        "--test",
+        "left",
+        "--val",
+        "0",
+        "--out",
+        s(&routes),
+    ];
+    args.extend(small);
+    let o = semapp(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    for (tiled, out) in [(false, "pred-routes"), (true, "pred-routes-tiled")] {
+        let out = tmp.path().join(out);
+        let mut args = vec!["predict", "--run", s(&routes), "--data", s(&ds)];
+        args.extend(["--scene", "left", "--out", s(&out)]);
+        if tiled {
+            args.push("--tiled");
+        }
+        let o = semapp(&args);
+        assert_eq!(o.status.success(), !tiled, "{}", text(&o));
+        if tiled {
+            assert!(text(&o).contains("route features"), "{}", text(&o));
+            assert!(!out.exists(), "a refused prediction left its directory");
+        } else {
+            assert!(out.join("left_occupancy.npy").is_file());
+        }
+    }
     let o = semapp(&["weights", "export", "--run", s(&ds), "--out", s(&st)]);
     assert!(
         !o.status.success() && text(&o).contains("config.json"),
