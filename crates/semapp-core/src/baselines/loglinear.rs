@@ -157,7 +157,7 @@ fn scene_features(
 
 /// The summed-area table of a `w x h` plane into `sat` (`(w + 1) x (h + 1)`,
 /// first row and column 0): any box's sum in four lookups.
-pub(super) fn fill_summed_area(plane: &[f32], w: usize, h: usize, sat: &mut [f64]) {
+fn fill_summed_area(plane: &[f32], w: usize, h: usize, sat: &mut [f64]) {
     for r in 0..h {
         let mut row = 0f64;
         for k in 0..w {
@@ -169,7 +169,7 @@ pub(super) fn fill_summed_area(plane: &[f32], w: usize, h: usize, sat: &mut [f64
 
 /// The mean over the part of the square of radius `rad` around cell
 /// (`r`, `k`) that lies inside the `w x h` plane of summed-area table `sat`.
-pub(super) fn box_mean(sat: &[f64], w: usize, h: usize, r: usize, k: usize, rad: usize) -> f32 {
+fn box_mean(sat: &[f64], w: usize, h: usize, r: usize, k: usize, rad: usize) -> f32 {
     let (r0, r1) = (r.saturating_sub(rad), (r + rad + 1).min(h));
     let (k0, k1) = (k.saturating_sub(rad), (k + rad + 1).min(w));
     let s = sat[r1 * (w + 1) + k1] - sat[r0 * (w + 1) + k1] - sat[r1 * (w + 1) + k0]
@@ -178,7 +178,7 @@ pub(super) fn box_mean(sat: &[f64], w: usize, h: usize, r: usize, k: usize, rad:
 }
 
 /// A box radius in whole cells (at least one).
-pub(super) fn radius_cells(radius_m: f64, cell_m: f64) -> usize {
+fn radius_cells(radius_m: f64, cell_m: f64) -> usize {
     ((radius_m / cell_m).round() as usize).max(1)
 }
 

@@ -291,20 +291,17 @@ pub fn route_features(flow: &[f64], w: usize, h: usize, cell_m: f64, radii_m: &[
         .iter()
         .map(|&f| if mean > 0.0 { (f / mean) as f32 } else { 0.0 })
         .collect();
-    let mut sat = vec![0f64; (w + 1) * (h + 1)];
-    super::loglinear::fill_summed_area(&rel, w, h, &mut sat);
-    let nr = radii_m.len();
-    let mut x = vec![0f32; n * nr];
-    for (ri, &rm) in radii_m.iter().enumerate() {
-        let rad = super::loglinear::radius_cells(rm, cell_m);
-        for r in 0..h {
-            for k in 0..w {
-                let m = super::loglinear::box_mean(&sat, w, h, r, k, rad) as f64;
-                x[(r * w + k) * nr + ri] = (m + FLOW_FLOOR).ln() as f32;
-            }
-        }
-    }
-    x
+    let plane = Layers::from_vec(1, w, h, rel).expect("the flow has one value per cell");
+    // The log-linear model's box means of one plane: its own value, then one per radius.
+    let (boxes, nf) = super::loglinear::features(&plane, cell_m, radii_m);
+    boxes
+        .chunks(nf)
+        .flat_map(|row| {
+            row[1..]
+                .iter()
+                .map(|&m| (m as f64 + FLOW_FLOOR).ln() as f32)
+        })
+        .collect()
 }
 
 /// The fraction of entrance per cell of `semantics`, if its class set has
