@@ -6,7 +6,9 @@
 
 The results table comes from the leave-one-map-out and leave-one-scene-out
 reports of docs/results/sdd13-context/ (new recipe and baselines, the same
-with route flow from routes-map/ and routes-scene/, and MAE-semapp2 with the
+with route flow from routes-map/ and routes-scene/, the networks on it with
+a correction weight chosen on validation maps from shrink-map/ and
+shrink-scene/, and MAE-semapp2 with the
 new recipe from its mae-map/ and mae-scene/ folders) and the
 paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-map-out
 only); the benchmark table from bench/results/latest.json. Each goes between
@@ -39,6 +41,14 @@ NAMES = {
 ROUTES = {
     "log-linear": "log-linear model with route flow (`--loglinear-routes`)",
     "semapp2-tiny-poisson-ll": "semapp2 tiny, Poisson loss, correcting the route-flow log-linear model",
+}
+
+# In shrink-map/ and shrink-scene/: the network on the route-flow prior with
+# its correction weight chosen on the validation maps (`@shrink`).
+SHRINK = {
+    "semapp2-tiny-poisson-ll-shrink":
+        "the same, its correction weight chosen on the validation maps (`@shrink`)",
+    "semapp2-tiny-poisson-ll-ens3-shrink": "the same, 3 seeds averaged, each with its weight",
 }
 
 
@@ -109,6 +119,11 @@ def results_table():
     for m in ROUTES:
         if m != "log-linear":
             routes_row(m)
+    shrink, shrink_scene = (load(CONTEXT / "shrink-map/report.json"),
+                            load(CONTEXT / "shrink-scene/report.json"))
+    for m in SHRINK:
+        if any(r is not None and m in methods(r) for r in (shrink, shrink_scene)):
+            rows.append("| " + " | ".join([SHRINK[m]] + cell(shrink, m) + cell(shrink_scene, m)) + " |")
     # Other networks with the new recipe, run leave-one-map-out on their own.
     mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")
     for m in methods(mae) if mae is not None else []:

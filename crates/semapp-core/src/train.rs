@@ -778,9 +778,10 @@ fn validation_kl(
             target_scale: cfg.target_scale,
             device,
             stitching: &Stitching::default(),
+            correction_weight: 1.0,
         };
         let (raw, _) = map.assemble(sem, &windows, bs)?;
-        let grids = map.finish(raw, s.offset.as_ref());
+        let grids = map.finish(&raw, s.offset.as_ref());
         for (g, t) in grids.iter().zip(truth) {
             total += crate::metrics::kl_divergence(
                 t.data(),

@@ -13,6 +13,7 @@ use semapp_core::eval::crossval::{
 };
 use semapp_core::eval::report::INFO_GAIN;
 use semapp_core::objective::TargetScale;
+use semapp_core::predict::CORRECTION_WEIGHTS;
 use semapp_core::train::{Recipe, Selection, TrainObserver};
 
 /// Training seeds burn's process-wide random generator: tests that train
@@ -370,7 +371,15 @@ fn methods_name_their_objective() {
         same.unwrap().run_label(1),
         "semapp2-tiny-poisson-ll-init-sim-pre-seed1"
     );
+    // A correction weight chosen on validation maps predicts with the
+    // network's own runs.
+    let shrunk = Method::parse("semapp2/poisson+log-linear@ens2@shrink", 0.0).unwrap();
+    assert_eq!(shrunk.label(), "semapp2-tiny-poisson-ll-ens2-shrink");
+    assert_eq!(shrunk.run_label(1), "semapp2-tiny-poisson-ll-seed1");
     for bad in [
+        "semapp2@shrink",
+        "semapp2/poisson@shrink",
+        "log-linear@shrink",
         "semapp2@init=",
         "class-prior@init=runs/x",
         "semapp2@ens1",
@@ -399,6 +408,7 @@ fn an_ensemble_averages_its_members_and_shares_their_runs() {
         Method::parse("semapp2/poisson+log-linear@ens2", 0.0).unwrap(),
         Method::parse("semapp2/poisson+log-linear", 0.0).unwrap(),
         Method::parse("semapp2/poisson+log-linear@seed1", 0.0).unwrap(),
+        Method::parse("semapp2/poisson+log-linear@ens2@shrink", 0.0).unwrap(),
     ];
     cfg.folds = vec!["a".into()];
     // Members must move away from the prior they all start at: no warm-up
@@ -446,6 +456,19 @@ fn an_ensemble_averages_its_members_and_shares_their_runs() {
             .seconds
     };
     assert!(seconds("semapp2-tiny-poisson-ll") < seconds("semapp2-tiny-poisson-ll-ens2"));
+    // The shrunk ensemble chose one weight per member on the validation
+    // maps, from the runs above (no other run directory was made).
+    let shrunk = report
+        .per_map
+        .iter()
+        .find(|r| r.method == "semapp2-tiny-poisson-ll-ens2-shrink")
+        .unwrap();
+    assert_eq!(shrunk.correction_weights.len(), 2);
+    for w in &shrunk.correction_weights {
+        assert!(CORRECTION_WEIGHTS.contains(w), "{w}");
+    }
+    assert!(shrunk.seconds < seconds("semapp2-tiny-poisson-ll-ens2"));
+    assert!((read("semapp2-tiny-poisson-ll-ens2-shrink").sum() - 1.0).abs() < 1e-4);
 }
 
 /// Folds run as separate tasks into one directory (as a Slurm array does),

@@ -346,6 +346,176 @@ fn poisson_run_selects_by_validation_kl_and_predicts_scenes() {
     }
 }
 
+/// A log-linear model of two striped scenes at two radii.
+fn small_log_linear() -> NetworkPrior {
+    let train = [stripes("a", 0), stripes("b", 3)];
+    let refs: Vec<&Scene> = train.iter().collect();
+    let ll = LogLinearConfig {
+        radii_m: vec![1.0, 3.0],
+        ..LogLinearConfig::default()
+    };
+    NetworkPrior::fit(PriorKind::LogLinear, &refs, Target::Occupancy, &ll).unwrap()
+}
+
+/// A network with random weights (a correction far from zero; the same
+/// weights at every call), predicting as a correction to a log-linear
+/// model fitted on two scenes.
+fn random_correction(device: &Device) -> Predictor {
+    let fitted = small_log_linear();
+    let cfg = poisson_config(ModelKind::Semapp2, "tiny", Some(PriorKind::LogLinear));
+    device.seed(17);
+    let mut p = Predictor::new(
+        cfg.model.clone(),
+        cfg.model.init(device).unwrap(),
+        16,
+        device.clone(),
+    );
+    p.objective = cfg.objective;
+    p.target_scale = TargetScale::Mean;
+    p.priors = vec![fitted];
+    p
+}
+
+/// The correction weight scales the network's log-intensity correction: 0
+/// is the prior exactly, 1 the network as it is, and any weight `w` the
+/// normalised geometric interpolation `q0^(1-w) q1^w` of the two, whole map
+/// or tiled.
+#[test]
+fn correction_weight_interpolates_prior_and_network_in_log_space() {
+    use semapp_core::dataset::{read_npy, write_npy, NpyRows};
+    use semapp_core::predict::TiledOptions;
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let device = Device::flex();
+    let test = stripes("t", 1);
+    let windows = sliding_windows(32, 32, 16, 4).unwrap();
+    let at = |w: f64| {
+        random_correction(&device)
+            .with_correction_weight(w)
+            .unwrap()
+            .predict_scene(&test, &windows, 8)
+            .unwrap()
+            .0
+            .remove(0)
+    };
+    let (q0, q1, q_half, q_amp) = (at(0.0), at(1.0), at(0.5), at(1.5));
+    let prior = random_correction(&device).priors[0]
+        .distribution(&test)
+        .unwrap();
+    let n = prior.len() as f64;
+    for (got, &want) in q0.data().iter().zip(prior.data()) {
+        let want = (1.0 - PRIOR_FLOOR) * want as f64 + PRIOR_FLOOR / n;
+        assert!((*got as f64 - want).abs() < 1e-6 * want.max(1e-3));
+    }
+    let (plain, _) = random_correction(&device)
+        .predict_scene(&test, &windows, 8)
+        .unwrap();
+    assert!(max_abs_diff(plain[0].data(), q1.data()) < 1e-7);
+    assert!(
+        max_abs_diff(q0.data(), q1.data()) > 1e-4,
+        "no correction to scale"
+    );
+    for (w, q) in [(0.5, &q_half), (1.5, &q_amp)] {
+        // ln q_w - (1-w) ln q0 - w ln q1 is the same constant in every cell.
+        let c: Vec<f64> = q
+            .data()
+            .iter()
+            .zip(q0.data().iter().zip(q1.data()))
+            .map(|(&q, (&a, &b))| {
+                (q as f64).ln() - (1.0 - w) * (a as f64).ln() - w * (b as f64).ln()
+            })
+            .collect();
+        let spread =
+            c.iter().cloned().fold(f64::MIN, f64::max) - c.iter().cloned().fold(f64::MAX, f64::min);
+        assert!(spread < 1e-4, "weight {w}: log-offset spread {spread}");
+    }
+    // Tiled prediction scales the correction the same way.
+    let tmp = tempfile::tempdir().unwrap();
+    let sem_path = tmp.path().join("sem.npy");
+    write_npy(&sem_path, &[5, 32, 32], test.semantics.data()).unwrap();
+    let out = tmp.path().join("half.npy");
+    let options = TiledOptions {
+        stride: 4,
+        batch: 8,
+        strip_rows: 20,
+    };
+    random_correction(&device)
+        .with_correction_weight(0.5)
+        .unwrap()
+        .predict_tiled(
+            &mut NpyRows::open(&sem_path).unwrap(),
+            test.meta.cell_m,
+            &options,
+            std::slice::from_ref(&out),
+            &mut |_, _| {},
+        )
+        .unwrap();
+    let (_, tiled) = read_npy(&out).unwrap();
+    assert!(max_abs_diff(&tiled, q_half.data()) <= 1e-5 * q_half.max());
+    // Refused: a weight that is not a number, and any weight but 1 for a
+    // network without a prior.
+    assert!(random_correction(&device)
+        .with_correction_weight(f64::NAN)
+        .is_err());
+    let cfg = config(ModelKind::Semapp2, "tiny");
+    let paper = || {
+        Predictor::new(
+            cfg.model.clone(),
+            cfg.model.init(&device).unwrap(),
+            16,
+            device.clone(),
+        )
+    };
+    assert!(paper().with_correction_weight(0.5).is_err());
+    assert!(paper().with_correction_weight(1.0).is_ok());
+}
+
+/// The weight chosen on scenes with ground truth is the one with the lowest
+/// mean KL, and each KL it reports is the KL of that weight's prediction.
+#[test]
+fn correction_weight_is_chosen_by_kl_on_the_given_scenes() {
+    use semapp_core::metrics::{kl_divergence, PAPER_EPS};
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let device = Device::flex();
+    let val = [stripes("v", 2), stripes("w", 5)];
+    let refs: Vec<&Scene> = val.iter().collect();
+    let weights = [1.0, 0.0, 0.5, 1.5];
+    let p = random_correction(&device);
+    let choice = p.choose_correction_weight(&refs, 4, 8, &weights).unwrap();
+    assert_eq!(choice.tried.len(), weights.len());
+    for &(w, kl) in &choice.tried {
+        let q = random_correction(&device)
+            .with_correction_weight(w)
+            .unwrap();
+        let mean: f64 = val
+            .iter()
+            .map(|s| {
+                let windows = sliding_windows(32, 32, 16, 4).unwrap();
+                let (g, _) = q.predict_scene(s, &windows, 8).unwrap();
+                let t = s.occupancy.as_ref().unwrap();
+                kl_divergence(t.data(), g[0].data(), 32, 32, PAPER_EPS).unwrap()
+            })
+            .sum::<f64>()
+            / val.len() as f64;
+        assert!(
+            (kl - mean).abs() < 1e-9 * mean.max(1.0),
+            "weight {w}: {kl} vs {mean}"
+        );
+    }
+    let best =
+        choice.tried.iter().cloned().fold(
+            (f64::NAN, f64::INFINITY),
+            |b, t| if t.1 < b.1 { t } else { b },
+        );
+    assert_eq!(choice.weight, best.0);
+    // A scene without ground truth cannot choose.
+    let mut blind = stripes("x", 0);
+    blind.occupancy = None;
+    assert!(p
+        .choose_correction_weight(&[&blind], 4, 8, &weights)
+        .is_err());
+    assert!(p.choose_correction_weight(&refs, 4, 8, &[]).is_err());
+}
+
 #[test]
 fn configurations_that_cannot_train_are_refused() {
     let tmp = tempfile::tempdir().unwrap();
@@ -467,13 +637,7 @@ fn tiled_prediction_equals_whole_map_prediction() {
     use semapp_core::dataset::{read_npy, write_npy, NpyRows};
     use semapp_core::predict::TiledOptions;
     let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    let train = [stripes("a", 0), stripes("b", 3)];
-    let refs: Vec<&Scene> = train.iter().collect();
-    let ll = LogLinearConfig {
-        radii_m: vec![1.0, 3.0],
-        ..LogLinearConfig::default()
-    };
-    let fitted = NetworkPrior::fit(PriorKind::LogLinear, &refs, Target::Occupancy, &ll).unwrap();
+    let fitted = small_log_linear();
     let tmp = tempfile::tempdir().unwrap();
     let device = Device::flex();
     let poisson = {

@@ -60,7 +60,9 @@ pub struct AblationArgs {
     Objectives: paper (default), poisson, poisson+class-prior, poisson+log-linear (see `semapp train --help`),\n\
     e.g. semapp2/poisson+log-linear. Options after a network: @tta (predict each window under the 8\n\
     symmetries of the square, averaged), @taper (weight overlapping windows towards their centres), @ensN\n\
-    (N networks from consecutive seeds, their distributions averaged), @seedK (seeds start at seed + K), e.g.\n\
+    (N networks from consecutive seeds, their distributions averaged), @seedK (seeds start at seed + K),\n\
+    @init=RUN (every fold's training starts from that run's weights), @shrink (each network's correction to its\n\
+    prior scaled by the weight, of 0-1.5, with the lowest KL on the fold's validation maps), e.g.\n\
     semapp2/poisson+log-linear@ens3@tta. Variants share training runs: adding @tta to a finished run only predicts.\n\
     Every report has an information-gain column: KL(class prior) - KL(method).\n\
     CPU-sized defaults as `semapp train` (12 epochs, 24 windows per map); --paper for the paper's sizes.\n\

@@ -65,6 +65,14 @@ pub struct PredictArgs {
     /// the most context, instead of equally.
     #[arg(long)]
     pub taper: bool,
+    /// Scale a run's correction to its prior by this factor before the
+    /// prior is added: 1 is the network as trained, 0 its prior alone,
+    /// between them the correction shrunk towards the prior (`eval crossval`'s
+    /// `@shrink` chooses it on validation maps), or `auto`: the weight
+    /// `semapp train` chose on the run's validation maps. Runs with a
+    /// prior only.
+    #[arg(long, default_value = "1", value_parser = correction_weight, allow_negative_numbers = true)]
+    pub correction_weight: CorrectionWeight,
     /// Windows per network call.
     #[arg(long, default_value_t = 32, value_parser = at_least_one)]
     pub batch: usize,
@@ -87,6 +95,25 @@ pub struct PredictArgs {
     pub px_per_cell: u32,
 }
 
+/// `--correction-weight`: a number, or the run's own choice.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CorrectionWeight {
+    Fixed(f64),
+    Auto,
+}
+
+fn correction_weight(s: &str) -> std::result::Result<CorrectionWeight, String> {
+    if s == "auto" {
+        return Ok(CorrectionWeight::Auto);
+    }
+    match s.parse::<f64>() {
+        Ok(w) if w.is_finite() => Ok(CorrectionWeight::Fixed(w)),
+        _ => Err(format!(
+            "\"{s}\" is neither a number nor auto (1: the network as trained, 0: its prior)"
+        )),
+    }
+}
+
 /// Maps larger than this many cells are predicted in strips.
 const TILED_ABOVE_CELLS: usize = 1 << 22;
 
@@ -103,6 +130,15 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         },
         taper: args.taper,
     });
+    let weight = match args.correction_weight {
+        CorrectionWeight::Fixed(w) => w,
+        CorrectionWeight::Auto => {
+            let w = Predictor::saved_correction(&args.run)?.weight;
+            println!("correction weight {w} (chosen on the run's validation maps)");
+            w
+        }
+    };
+    let predictor = predictor.with_correction_weight(weight)?;
     if let (Some(d), Some(s)) = (&args.data, &args.scene) {
         let dir = d.join(s);
         let meta = SceneMeta::read(&dir)?;

@@ -14,6 +14,7 @@ use semapp_core::crops::{CropSampler, Symmetry};
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::models::{device_by_name, ModelKind, ModelSpec};
 use semapp_core::objective::{Objective, TargetScale};
+use semapp_core::predict::Predictor;
 use semapp_core::train::{EpochRecord, Recipe, Selection, TrainConfig, TrainObserver, Trainer};
 
 #[derive(Args)]
@@ -446,7 +447,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             state.best_epoch,
             dir.join("best.bpk").display()
         );
-        return Ok(());
+        return choose_correction(&trainer, &scenes);
     }
     let (Some(data), Some(out)) = (&args.data, &args.out) else {
         bail!("--data and --out are required (or --resume)");
@@ -598,6 +599,39 @@ pub fn train(args: TrainArgs) -> Result<()> {
             ""
         },
         out.display()
+    );
+    choose_correction(&trainer, &scenes)
+}
+
+/// For a run that corrects a prior and has validation maps: the weight on
+/// its correction with the lowest validation KL, saved in the run for
+/// `semapp predict --correction-weight auto`.
+fn choose_correction(trainer: &Trainer, scenes: &[Scene]) -> Result<()> {
+    let cfg = &trainer.config;
+    if cfg.objective.prior().is_none() || cfg.val_scenes.is_empty() {
+        return Ok(());
+    }
+    if !cfg.model.targets.iter().any(|t| t.is_distribution()) {
+        return Ok(());
+    }
+    let predictor = Predictor::load(&trainer.dir, false, crate::device()?)?;
+    let choice = predictor
+        .choose_for_run(&trainer.dir, scenes)
+        .context("choosing the correction weight on the validation maps")?;
+    let kl = |w: f64| {
+        choice
+            .tried
+            .iter()
+            .find(|t| t.0 == w)
+            .map_or(f64::NAN, |t| t.1)
+    };
+    println!(
+        "correction weight {} has the lowest validation KL ({:.4}; as trained {:.4}, the prior {:.4}); \
+         `semapp predict --correction-weight auto` uses it",
+        choice.weight,
+        kl(choice.weight),
+        kl(1.0),
+        kl(0.0)
     );
     Ok(())
 }

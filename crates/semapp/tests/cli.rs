@@ -364,6 +364,82 @@ fn train_predict_and_crossval_on_the_example_map() {
             assert!(out.join("left_occupancy.npy").is_file());
         }
     }
+    // A run that corrects a prior and has a validation map chooses the
+    // weight on its correction there; `predict --correction-weight auto`
+    // uses it, and a run without one says why it cannot.
+    let shrunk = tmp.path().join("run-shrink");
+    let mut args = vec![
+        "train",
+        "--data",
+        s(&ds),
+        "--objective",
+        "poisson+log-linear",
+        "--select-by",
+        "kl",
+        "--train-scenes",
+        "left",
+        "--val-scenes",
+        "right",
+        "--out",
+        s(&shrunk),
+    ];
+    args.extend(small);
+    let o = semapp(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("lowest validation KL"), "{}", text(&o));
+    let choice: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shrunk.join("correction.json")).unwrap())
+            .unwrap();
+    assert!(choice["weight"].as_f64().is_some(), "{choice}");
+    let auto = tmp.path().join("pred-auto");
+    let o = semapp(&[
+        "predict",
+        "--run",
+        s(&shrunk),
+        "--data",
+        s(&ds),
+        "--scene",
+        "left",
+        "--correction-weight",
+        "auto",
+        "--out",
+        s(&auto),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("chosen on the run's validation maps"),
+        "{}",
+        text(&o)
+    );
+    for (weight, says) in [
+        ("auto", "correction.json"),
+        ("0.5", "corrects a prior"),
+        ("half", "neither a number nor auto"),
+    ] {
+        let out = tmp.path().join("pred-refused");
+        let o = semapp(&[
+            "predict",
+            "--run",
+            s(&run),
+            "--data",
+            s(&ds),
+            "--scene",
+            "left",
+            "--correction-weight",
+            weight,
+            "--out",
+            s(&out),
+        ]);
+        assert!(
+            !o.status.success() && text(&o).contains(says),
+            "{weight}: {}",
+            text(&o)
+        );
+        assert!(
+            !out.exists(),
+            "{weight}: a refused prediction left its directory"
+        );
+    }
     let o = semapp(&["weights", "export", "--run", s(&ds), "--out", s(&st)]);
     assert!(
         !o.status.success() && text(&o).contains("config.json"),

@@ -6,7 +6,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --versus mae-map METHOD
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --alone stops-map METHOD
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --routes map|scene
-
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --shrink map|scene
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
@@ -25,6 +25,12 @@ With --routes map|scene: per map, routes-map/ (or routes-scene/), where
 the log-linear model has the route-flow feature: its network and its
 log-linear model beside the class prior and, from map/ (scene/), the
 log-linear model without routes and semapp2 on it (seed 0, 3 seeds).
+With --shrink map|scene: per map, shrink-map/ (or shrink-scene/): the
+network on the route-flow prior as trained and with its correction
+weight chosen on the validation maps (@shrink, the weights chosen), the
+same for the 3-seed ensemble where it ran, and the baselines, with exact
+Wilcoxon p of each network against each baseline and of @shrink against
+the network as trained.
 Standard library only.
 """
 import json
@@ -190,8 +196,53 @@ def routes(root, proto):
         print("| %s better on | %s |" % (cols[a][2], " | ".join(row)))
 
 
+def shrink(root, proto):
+    """Per map: the networks of shrink-<proto>/ with and without @shrink
+    beside the baselines of the same folds."""
+    rep = load(root / ("shrink-" + proto))
+    cols = [
+        (NET, "network"),
+        (NET + "-shrink", "network, @shrink"),
+        (NET + "-ens3", "3 seeds"),
+        (NET + "-ens3-shrink", "3 seeds, @shrink"),
+        ("log-linear", "log-linear, routes"),
+        ("class-prior", "class prior"),
+    ]
+    kl, weights = {}, {}
+    for r in rep["per_map"]:
+        kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+        if r.get("correction_weights"):
+            weights.setdefault(r["test"], {})[r["method"]] = r["correction_weights"]
+    maps = sorted(kl)
+    cols = [(m, n) for m, n in cols if all(m in kl[t] for t in maps)]
+    fmt_w = lambda ws: "/".join("%g" % w for w in ws)
+    print("| map | %s | weights chosen |" % " | ".join(n for _, n in cols))
+    print("| --- |" + " --- |" * (len(cols) + 1))
+    for t in maps:
+        ws = [fmt_w(weights.get(t, {}).get(m, [])) for m, _ in cols if m.endswith("-shrink")]
+        print("| %s | %s | %s |" % (t.replace("stanford_", ""),
+                                    " | ".join("%.3f" % kl[t][m] for m, _ in cols), " ; ".join(ws)))
+    mean = lambda xs: sum(xs) / len(xs)
+    print("| mean | %s | |" % " | ".join("%.3f" % mean([kl[t][m] for t in maps]) for m, _ in cols))
+    for a, name in cols:
+        if not a.startswith(NET):
+            continue
+        row = []
+        for b, _ in cols:
+            if b == a or (b.startswith(NET) and not (b == a[: -len("-shrink")] and a.endswith("-shrink"))):
+                row.append("")
+                continue
+            d = [kl[t][b] - kl[t][a] for t in maps]
+            row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
+        print("| %s better on | %s | |" % (name, " | ".join(row)))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--shrink" in sys.argv:
+        rest = sys.argv[sys.argv.index("--shrink") + 1:]
+        shrink(root, rest[0] if rest and rest[0] in ("map", "scene") else "map")
+        return
     if "--routes" in sys.argv:
         rest = sys.argv[sys.argv.index("--routes") + 1:]
         routes(root, rest[0] if rest and rest[0] in ("map", "scene") else "map")

@@ -44,6 +44,12 @@ pub enum Method {
         /// directory or `.bpk`, e.g. pretrained on simulated cities).
         #[serde(default, skip_serializing_if = "Option::is_none")]
         init: Option<String>,
+        /// Scale each member's correction to its prior by the weight with
+        /// the lowest KL on the fold's validation maps (`@shrink`, see
+        /// [`crate::predict::CORRECTION_WEIGHTS`]); the training is shared
+        /// with the network without it.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        shrink: bool,
     },
     /// Uniform prior over walkable cells.
     Uniform,
@@ -66,7 +72,9 @@ impl Method {
     /// `@taper` (weight overlapping windows towards their centres), `@ensN`
     /// (N networks from consecutive seeds, their distributions averaged),
     /// `@seedK` (seeds start at `seed + K`), `@init=RUN` (every training
-    /// starts from that run's `best.bpk` or that `.bpk` file).
+    /// starts from that run's `best.bpk` or that `.bpk` file), `@shrink`
+    /// (the correction to the prior scaled by a weight chosen on the
+    /// validation maps; objectives with a prior only).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
         let mut parts = spec.split('@');
         let spec = parts.next().unwrap_or_default();
@@ -74,9 +82,11 @@ impl Method {
         let mut members = 1;
         let mut seed_offset = 0;
         let mut init = None;
+        let mut shrink = false;
         for option in parts {
             match option {
                 "tta" => stitching.symmetries = Symmetry::ALL.to_vec(),
+                "shrink" => shrink = true,
                 "taper" => stitching.taper = true,
                 o if o.starts_with("init=") && o.len() > 5 => init = Some(o[5..].to_string()),
                 o => match (
@@ -88,7 +98,7 @@ impl Method {
                     _ => {
                         return Err(ParseMethodError(format!(
                             "unknown option \"@{o}\" in \"{spec}\": use @tta, @taper, @ensN \
-                             (N >= 2 networks), @seedK or @init=RUN"
+                             (N >= 2 networks), @seedK, @init=RUN or @shrink"
                         )))
                     }
                 },
@@ -104,10 +114,11 @@ impl Method {
                 if stitching != Stitching::default()
                     || members > 1
                     || seed_offset > 0
-                    || init.is_some() =>
+                    || init.is_some()
+                    || shrink =>
             {
                 Err(ParseMethodError(format!(
-                    "{name} is not a network: @tta, @taper, @ensN, @seedK and @init apply to networks only"
+                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init and @shrink apply to networks only"
                 )))
             }
             "uniform" => Ok(Method::Uniform),
@@ -115,6 +126,12 @@ impl Method {
             "log-linear" => Ok(Method::LogLinear),
             other => {
                 let kind = ModelKind::parse(other).map_err(|e| ParseMethodError(e.to_string()))?;
+                if shrink && objective.prior().is_none() {
+                    return Err(ParseMethodError(format!(
+                        "@shrink in \"{spec}\" scales a correction to a prior: use the objective \
+                         poisson+class-prior or poisson+log-linear"
+                    )));
+                }
                 let preset = if preset.is_empty() {
                     kind.default_preset().to_string()
                 } else {
@@ -133,6 +150,7 @@ impl Method {
                     members,
                     seed_offset,
                     init,
+                    shrink,
                 })
             }
         }
@@ -179,6 +197,7 @@ impl Method {
                 members,
                 seed_offset,
                 init,
+                shrink,
             } => {
                 let mut label = network_label(*kind, preset, *mask_ratio, *objective);
                 label.push_str(&init_label(init));
@@ -193,6 +212,9 @@ impl Method {
                 }
                 if *seed_offset > 0 {
                     label.push_str(&format!("-seed{seed_offset}"));
+                }
+                if *shrink {
+                    label.push_str("-shrink");
                 }
                 label
             }

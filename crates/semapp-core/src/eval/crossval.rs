@@ -41,7 +41,7 @@ use crate::io::{read_json, write_json};
 use crate::metrics::{score, speed_errors, MetricsError};
 use crate::models::{ModelKind, ModelSpec};
 use crate::objective::{Objective, TargetScale};
-use crate::predict::{PredictError, Predictor};
+use crate::predict::{PredictError, Predictor, CORRECTION_WEIGHTS};
 use crate::rendering::{render_comparison, render_heatmap, render_semantics};
 use crate::train::{
     initial_weights, RunState, Selection, TrainConfig, TrainError, TrainObserver, Trainer,
@@ -306,6 +306,7 @@ fn run_fold_at(
         observer.on_task(fi, cfg.folds.len(), test_name, &label, false);
         let start = Instant::now();
         let mut curve = Vec::new();
+        let mut correction_weights = Vec::new();
         let prediction = match method {
             Method::Uniform if cfg.target == Target::Speed => {
                 let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
@@ -329,6 +330,7 @@ fn run_fold_at(
                 members,
                 seed_offset,
                 init,
+                shrink,
             } => {
                 let spec = ModelSpec::new(
                     *kind,
@@ -357,8 +359,21 @@ fn run_fold_at(
                     if k == 0 {
                         curve = history;
                     }
-                    let predictor = Predictor::load(&run_dir, false, device.clone())?
+                    let mut predictor = Predictor::load(&run_dir, false, device.clone())?
                         .with_stitching(stitching.clone());
+                    if *shrink {
+                        // Chosen on the fold's validation maps, as the
+                        // epoch was: the test map is not looked at.
+                        let val_scenes: Vec<&Scene> = val.iter().filter_map(|n| find(n)).collect();
+                        let choice = predictor.choose_correction_weight(
+                            &val_scenes,
+                            cfg.stride,
+                            32,
+                            &CORRECTION_WEIGHTS,
+                        )?;
+                        correction_weights.push(choice.weight);
+                        predictor = predictor.with_correction_weight(choice.weight)?;
+                    }
                     let (grids, _) = predictor.predict_scene(test, &windows, 32)?;
                     let g = grids
                         .into_iter()
@@ -414,6 +429,7 @@ fn run_fold_at(
             metrics,
             seconds: start.elapsed().as_secs_f64(),
             curve,
+            correction_weights,
         };
         write_json(&res_path, &r)?;
         observer.on_result(&r);

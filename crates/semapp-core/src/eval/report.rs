@@ -135,6 +135,10 @@ pub struct MapResult {
     /// A network's training history, epoch by epoch (its learning curve).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub curve: Vec<EpochRecord>,
+    /// The correction weight each member of a `@shrink` network predicted
+    /// with, as chosen on the fold's validation maps.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub correction_weights: Vec<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

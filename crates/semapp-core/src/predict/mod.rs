@@ -37,12 +37,21 @@ pub enum PredictError {
     Prior(#[from] BaselineError),
     #[error(transparent)]
     Dataset(#[from] crate::dataset::DatasetError),
+    #[error("{scene}: {source}")]
+    Metrics {
+        scene: String,
+        source: crate::metrics::MetricsError,
+    },
 }
 
 type Result<T> = std::result::Result<T, PredictError>;
 
 /// The file of a run's fitted priors.
 pub const PRIOR_FILE: &str = "prior.json";
+
+/// The file of a run's correction weight chosen on its validation maps
+/// ([`Predictor::choose_for_run`]).
+pub const CORRECTION_FILE: &str = "correction.json";
 
 /// What prediction needs of a run's `config.json` (written by
 /// [`crate::train::TrainConfig`]; the rest of it is ignored here).
@@ -104,6 +113,9 @@ pub(crate) struct MapPredictor<'a> {
     pub(crate) target_scale: TargetScale,
     pub(crate) device: &'a Device,
     pub(crate) stitching: &'a Stitching,
+    /// The factor on the network's log-intensity correction (1: as trained,
+    /// 0: the prior alone); see [`Predictor::with_correction_weight`].
+    pub(crate) correction_weight: f32,
 }
 
 impl MapPredictor<'_> {
@@ -192,7 +204,14 @@ impl MapPredictor<'_> {
     /// Physical units from [`MapPredictor::assemble`]'s output: distributions
     /// summing to 1 (a softmax of the log-intensities plus the prior's
     /// `offset`, under the Poisson objective), speed in m/s.
-    pub(crate) fn finish(&self, raw: Layers, offset: Option<&Layers>) -> Vec<Grid> {
+    pub(crate) fn finish(&self, raw: &Layers, offset: Option<&Layers>) -> Vec<Grid> {
+        self.finish_weighted(raw, offset, self.correction_weight)
+    }
+
+    /// [`MapPredictor::finish`] with the correction scaled by `weight`
+    /// (before the prior's offset is added) instead of the predictor's own.
+    fn finish_weighted(&self, raw: &Layers, offset: Option<&Layers>, weight: f32) -> Vec<Grid> {
+        let weight = if offset.is_some() { weight as f64 } else { 1.0 };
         self.spec
             .targets
             .iter()
@@ -204,7 +223,7 @@ impl MapPredictor<'_> {
                     return g;
                 }
                 if let Objective::Poisson { .. } = self.objective {
-                    let mut z: Vec<f64> = g.data().iter().map(|&v| v as f64).collect();
+                    let mut z: Vec<f64> = g.data().iter().map(|&v| weight * v as f64).collect();
                     if let Some(o) = offset {
                         for (z, &o) in z.iter_mut().zip(o.channel(i)) {
                             *z += o as f64;
@@ -235,7 +254,24 @@ pub struct Predictor {
     pub priors: Vec<NetworkPrior>,
     /// How windows are combined into a map (see [`Predictor::with_stitching`]).
     pub stitching: Stitching,
+    /// The factor on the correction to the prior (see
+    /// [`Predictor::with_correction_weight`]).
+    pub correction_weight: f64,
     device: Device,
+}
+
+/// The correction weights [`Predictor::choose_correction_weight`] tries by
+/// default: the trained network first (ties keep it), the prior alone, and
+/// shrunk or amplified corrections between and beyond.
+pub const CORRECTION_WEIGHTS: [f64; 7] = [1.0, 0.0, 0.25, 0.5, 0.75, 1.25, 1.5];
+
+/// What [`Predictor::choose_correction_weight`] measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CorrectionChoice {
+    /// The weight with the lowest mean KL.
+    pub weight: f64,
+    /// Every weight tried, with its mean KL(P‖Q) over the scenes and targets.
+    pub tried: Vec<(f64, f64)>,
 }
 
 impl Predictor {
@@ -251,6 +287,7 @@ impl Predictor {
             objective: Objective::Paper,
             priors: Vec::new(),
             stitching: Stitching::default(),
+            correction_weight: 1.0,
             device,
         }
     }
@@ -259,6 +296,149 @@ impl Predictor {
     pub fn with_stitching(mut self, stitching: Stitching) -> Self {
         self.stitching = stitching;
         self
+    }
+
+    /// Predicts with the network's log-intensity correction scaled by
+    /// `weight` before the prior's is added: 1 is the network as trained, 0
+    /// the prior alone, between them a correction shrunk towards the prior
+    /// (a network that learnt its few training maps too well). Only for a
+    /// run that corrects a prior.
+    pub fn with_correction_weight(mut self, weight: f64) -> Result<Self> {
+        if !weight.is_finite() {
+            return Err(PredictError::Setup(format!(
+                "correction weight {weight}: give a finite number (1: the network as trained, 0: its prior)"
+            )));
+        }
+        if self.priors.is_empty() && weight != 1.0 {
+            return Err(PredictError::Setup(
+                "a correction weight needs a run that corrects a prior (objective poisson+class-prior or poisson+log-linear)"
+                    .into(),
+            ));
+        }
+        self.correction_weight = weight;
+        Ok(self)
+    }
+
+    /// The correction weight among `weights` with the lowest mean KL(P‖Q)
+    /// of whole-map predictions (windows at `stride`) on `scenes`, which
+    /// must have ground truth for every distribution target: meant for the
+    /// run's validation maps, never a test map. The network runs once per
+    /// scene; each weight only re-weights its output.
+    pub fn choose_correction_weight(
+        &self,
+        scenes: &[&Scene],
+        stride: usize,
+        batch: usize,
+        weights: &[f64],
+    ) -> Result<CorrectionChoice> {
+        if self.priors.is_empty() {
+            return Err(PredictError::Setup(
+                "choosing a correction weight needs a run that corrects a prior".into(),
+            ));
+        }
+        if scenes.is_empty() || weights.is_empty() {
+            return Err(PredictError::Setup(
+                "choosing a correction weight needs at least one scene with ground truth and one weight"
+                    .into(),
+            ));
+        }
+        let map = self.map_predictor();
+        let size = self.crop_size;
+        let mut totals = vec![0.0; weights.len()];
+        let mut n = 0usize;
+        for scene in scenes {
+            let sem = &scene.semantics;
+            let (w, h) = (sem.width().max(size), sem.height().max(size));
+            let windows = crate::crops::sliding_windows(w, h, size, stride)?;
+            let (raw, _) = map.assemble(sem, &windows, batch)?;
+            let offset = prior_offsets(&self.priors, scene)?;
+            let truth: Vec<(usize, &Grid)> = self
+                .spec
+                .targets
+                .iter()
+                .enumerate()
+                .filter(|(_, t)| t.is_distribution())
+                .map(|(i, &t)| {
+                    scene.target(t).map(|g| (i, g)).ok_or_else(|| {
+                        PredictError::Setup(format!(
+                            "scene {} has no {t} ground truth to choose a correction weight on",
+                            scene.meta.name
+                        ))
+                    })
+                })
+                .collect::<Result<_>>()?;
+            for (total, &wt) in totals.iter_mut().zip(weights) {
+                let grids = map.finish_weighted(&raw, Some(&offset), wt as f32);
+                for &(i, t) in &truth {
+                    let g = &grids[i];
+                    *total += crate::metrics::kl_divergence(
+                        t.data(),
+                        g.data(),
+                        g.width(),
+                        g.height(),
+                        crate::metrics::PAPER_EPS,
+                    )
+                    .map_err(|source| PredictError::Metrics {
+                        scene: scene.meta.name.clone(),
+                        source,
+                    })?;
+                }
+            }
+            n += truth.len();
+        }
+        let tried: Vec<(f64, f64)> = weights
+            .iter()
+            .zip(&totals)
+            .map(|(&w, &t)| (w, t / n.max(1) as f64))
+            .collect();
+        let weight = tried
+            .iter()
+            .fold(None::<(f64, f64)>, |best, &(w, kl)| match best {
+                Some((_, b)) if b <= kl => best,
+                _ => Some((w, kl)),
+            })
+            .map_or(1.0, |(w, _)| w);
+        Ok(CorrectionChoice { weight, tried })
+    }
+
+    /// Chooses the correction weight of the run in `run_dir` (loaded as
+    /// this predictor was) on the run's own validation maps, found in
+    /// `scenes`, at the run's validation stride, and saves the choice as
+    /// [`CORRECTION_FILE`] for [`Predictor::saved_correction`].
+    pub fn choose_for_run(&self, run_dir: &Path, scenes: &[Scene]) -> Result<CorrectionChoice> {
+        #[derive(Deserialize)]
+        struct Validation {
+            val_scenes: Vec<String>,
+            val_stride: usize,
+        }
+        let config: Validation = crate::io::read_json(&run_dir.join("config.json"))?;
+        let val: Vec<&Scene> = config
+            .val_scenes
+            .iter()
+            .map(|n| {
+                scenes.iter().find(|s| &s.meta.name == n).ok_or_else(|| {
+                    PredictError::Setup(format!("validation scene {n} is not in the dataset"))
+                })
+            })
+            .collect::<Result<_>>()?;
+        let choice =
+            self.choose_correction_weight(&val, config.val_stride.max(1), 32, &CORRECTION_WEIGHTS)?;
+        crate::io::write_json(&run_dir.join(CORRECTION_FILE), &choice)?;
+        Ok(choice)
+    }
+
+    /// The correction weight saved in a run by [`Predictor::choose_for_run`].
+    pub fn saved_correction(run_dir: &Path) -> Result<CorrectionChoice> {
+        let path = run_dir.join(CORRECTION_FILE);
+        if !path.is_file() {
+            return Err(PredictError::Run {
+                path,
+                message: "not found: `semapp train` chooses a correction weight only for a run \
+                          that corrects a prior and has validation maps"
+                    .into(),
+            });
+        }
+        Ok(crate::io::read_json(&path)?)
     }
 
     /// Loads the best (or, with `last`, the latest) weights of a run.
@@ -293,6 +473,7 @@ impl Predictor {
             objective: config.objective,
             priors,
             stitching: Stitching::default(),
+            correction_weight: 1.0,
             device,
         })
     }
@@ -325,6 +506,7 @@ impl Predictor {
             target_scale: self.target_scale,
             device: &self.device,
             stitching: &self.stitching,
+            correction_weight: self.correction_weight as f32,
         }
     }
 
@@ -347,7 +529,7 @@ impl Predictor {
         }
         let map = self.map_predictor();
         let (raw, coverage) = map.assemble(semantics, windows, batch)?;
-        Ok((map.finish(raw, None), coverage))
+        Ok((map.finish(&raw, None), coverage))
     }
 
     /// Whole-map prediction of a scene, with the run's prior when it has one
@@ -366,6 +548,6 @@ impl Predictor {
         } else {
             Some(prior_offsets(&self.priors, scene)?)
         };
-        Ok((map.finish(raw, offset.as_ref()), coverage))
+        Ok((map.finish(&raw, offset.as_ref()), coverage))
     }
 }

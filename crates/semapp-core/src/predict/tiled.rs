@@ -255,7 +255,9 @@ impl Predictor {
                             let raw = means[(r * pw + k) * targets + t] as f64;
                             let v = match (self.spec.targets[t], offsets.get(t)) {
                                 (Target::Speed, _) => raw * SPEED_SCALE_MPS as f64,
-                                (_, Some(o)) => raw + o[r * width + k] as f64,
+                                (_, Some(o)) => {
+                                    self.correction_weight * raw + o[r * width + k] as f64
+                                }
                                 (_, None) => raw,
                             };
                             fin.add(v);
