@@ -847,6 +847,40 @@ pub fn write_scene(dataset: &Path, scene: &Scene, overwrite: bool) -> Result<()>
     w.commit().map(|_| ())
 }
 
+/// The unit a fold (or a cross-fitted prior) leaves out.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroupBy {
+    /// Only the test map (the paper's leave-one-map-out).
+    #[default]
+    Map,
+    /// The test map and every other map of the same scene ([`scene_of`]).
+    Scene,
+}
+
+impl std::str::FromStr for GroupBy {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "map" => Ok(GroupBy::Map),
+            "scene" => Ok(GroupBy::Scene),
+            other => Err(format!("unknown grouping \"{other}\": use map or scene")),
+        }
+    }
+}
+
+/// The place a map shows: its name without the trailing video number
+/// (`stanford_coupa3` and `stanford_coupa0` are both `stanford_coupa`;
+/// a name without digits is its own place).
+pub fn scene_of(map: &str) -> &str {
+    let stem = map.trim_end_matches(|c: char| c.is_ascii_digit());
+    if stem.is_empty() {
+        map
+    } else {
+        stem
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::baselines::{BaselineError, LogLinearConfig, NetworkPrior};
 use crate::crops::{extract, CropSampler, CropWindow, Symmetry};
-use crate::dataset::{Scene, Target};
+use crate::dataset::{GroupBy, Scene, Target};
 use crate::grid::{Grid, Layers};
 use crate::io::{self as fsio, IoError};
 use crate::models::vit::mask_rng;
@@ -145,6 +145,10 @@ pub enum Selection {
     ValKl,
 }
 
+/// The file of a run's cross-fitted training priors
+/// ([`TrainConfig::cross_fit_prior`]).
+pub const CROSS_FIT_PRIOR_FILE: &str = "prior-cross-fit.json";
+
 /// Everything a training run depends on (saved as `config.json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -174,6 +178,12 @@ pub struct TrainConfig {
     /// pretrained on simulated cities: its `best.bpk`); the same model spec.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<PathBuf>,
+    /// Train each map against the prior refitted without it (or without its
+    /// place), as the test map's prior is fitted without the test map,
+    /// instead of the prior fitted on every training map (validation and
+    /// test maps use that one either way); see [`NetworkPrior::cross_fitted`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cross_fit_prior: Option<GroupBy>,
 }
 
 fn default_val_stride() -> usize {
@@ -195,6 +205,25 @@ impl TrainConfig {
                     "initial weights {} not found (a run's best.bpk)",
                     init.display()
                 )));
+            }
+        }
+        if self.cross_fit_prior.is_some() && self.objective.prior().is_none() {
+            return Err(TrainError::Setup(
+                "a cross-fitted prior needs an objective with a prior (poisson+class-prior or poisson+log-linear)"
+                    .into(),
+            ));
+        }
+        if let Some(by) = self.cross_fit_prior {
+            let place = |n: &str| match by {
+                GroupBy::Map => n.to_string(),
+                GroupBy::Scene => crate::dataset::scene_of(n).to_string(),
+            };
+            for n in &self.train_scenes {
+                if self.train_scenes.iter().all(|m| place(m) == place(n)) {
+                    return Err(TrainError::Prior(BaselineError::NothingLeftToFit(
+                        n.clone(),
+                    )));
+                }
             }
         }
         if self.val_stride == 0 {
@@ -494,6 +523,20 @@ impl Trainer {
         }
     }
 
+    /// The run's training scenes, found in `scenes`.
+    fn training_scenes<'s>(&self, scenes: &'s [Scene]) -> Result<Vec<&'s Scene>> {
+        self.config
+            .train_scenes
+            .iter()
+            .map(|n| {
+                scenes
+                    .iter()
+                    .find(|s| &s.meta.name == n)
+                    .ok_or_else(|| TrainError::Setup(format!("scene {n} not given")))
+            })
+            .collect()
+    }
+
     /// The run's priors, one per target (none without one): fitted on the
     /// run's training maps only, saved as `prior.json` the first time and
     /// read back from there afterwards.
@@ -505,17 +548,7 @@ impl Trainer {
         if path.exists() {
             return Ok(fsio::read_json(&path)?);
         }
-        let train: Vec<&Scene> = self
-            .config
-            .train_scenes
-            .iter()
-            .map(|n| {
-                scenes
-                    .iter()
-                    .find(|s| &s.meta.name == n)
-                    .ok_or_else(|| TrainError::Setup(format!("scene {n} not given")))
-            })
-            .collect::<Result<_>>()?;
+        let train = self.training_scenes(scenes)?;
         let priors = self
             .config
             .model
@@ -525,6 +558,38 @@ impl Trainer {
             .collect::<std::result::Result<Vec<_>, _>>()?;
         fsio::write_json(&path, &priors)?;
         Ok(priors)
+    }
+
+    /// The priors each training map is trained against, in the order of
+    /// `train_scenes`: the run's own, or with [`TrainConfig::cross_fit_prior`]
+    /// one refitted per map without it (saved as `prior-cross-fit.json`
+    /// the first time and read back from there afterwards).
+    fn training_priors(
+        &self,
+        scenes: &[Scene],
+        priors: &[NetworkPrior],
+    ) -> Result<Vec<Vec<NetworkPrior>>> {
+        let cfg = &self.config;
+        let (Some(by), Some(kind)) = (cfg.cross_fit_prior, cfg.objective.prior()) else {
+            return Ok(vec![priors.to_vec(); cfg.train_scenes.len()]);
+        };
+        let path = self.dir.join(CROSS_FIT_PRIOR_FILE);
+        if path.exists() {
+            return Ok(fsio::read_json(&path)?);
+        }
+        let train = self.training_scenes(scenes)?;
+        let per_target = cfg
+            .model
+            .targets
+            .iter()
+            .map(|&t| NetworkPrior::cross_fitted(kind, &train, t, &cfg.loglinear, by))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        // [target][map] -> [map][target]
+        let per_map: Vec<Vec<NetworkPrior>> = (0..train.len())
+            .map(|m| per_target.iter().map(|ps| ps[m].clone()).collect())
+            .collect();
+        fsio::write_json(&path, &per_map)?;
+        Ok(per_map)
     }
 
     /// Trains until `recipe.epochs` or early stopping, continuing from the
@@ -555,10 +620,12 @@ impl Trainer {
             return Err(TrainError::Setup("no training scene".into()));
         }
         let priors = self.priors(scenes)?;
+        let train_priors = self.training_priors(scenes, &priors)?;
         let train: Vec<PreparedScene> = cfg
             .train_scenes
             .iter()
-            .map(|n| prepare(find(n)?, &spec.targets, cfg.target_scale, &priors))
+            .zip(&train_priors)
+            .map(|(n, p)| prepare(find(n)?, &spec.targets, cfg.target_scale, p))
             .collect::<Result<_>>()?;
         let val: Vec<PreparedScene> = cfg
             .val_scenes

@@ -225,6 +225,8 @@ fn test_map_ground_truth_never_reaches_a_prediction() {
         Method::LogLinear,
         Method::parse("semapp2/poisson+log-linear", 0.0).unwrap(),
         Method::parse("semapp/poisson+class-prior", 0.0).unwrap(),
+        // Each training map's own refitted prior: fitted on training maps too.
+        Method::parse("semapp2/poisson+log-linear@xfit", 0.0).unwrap(),
     ];
     cfg.folds = vec!["a".into()];
     cfg.vit_recipe.epochs = 1;
@@ -261,6 +263,16 @@ fn test_map_ground_truth_never_reaches_a_prediction() {
         .curve;
     assert_eq!(curve.len(), 1);
     assert!(curve[0].val_kl.is_some());
+    // The cross-fitted run kept one prior per training map (per target).
+    let xfit = one.join("folds/a/semapp2-tiny-poisson-ll-xfit");
+    let per_map: Vec<Vec<serde_json::Value>> =
+        serde_json::from_str(&std::fs::read_to_string(xfit.join("prior-cross-fit.json")).unwrap())
+            .unwrap();
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(xfit.join("config.json")).unwrap()).unwrap();
+    assert_eq!(per_map.len(), run["train_scenes"].as_array().unwrap().len());
+    assert!(per_map.iter().all(|p| p.len() == 1));
+    assert_eq!(run["cross_fit_prior"], "map");
     assert!(r1
         .to_markdown()
         .contains("Learning curve: semapp2-tiny-poisson-ll"));
@@ -303,6 +315,77 @@ fn scene_grouping_keeps_sibling_views_out_of_training() {
     let used: Vec<&String> = train.iter().chain(&val).collect();
     assert_eq!(used.len(), 3, "{used:?}");
     assert!(used.iter().all(|n| !n.starts_with('p')), "{used:?}");
+}
+
+/// A cross-fitted prior gives each training map the prior fitted without
+/// it (by map) or without every map of its place (by scene), and refuses a
+/// map whose place is all there is.
+#[test]
+fn cross_fitted_priors_leave_each_map_or_its_place_out() {
+    use semapp_core::baselines::{NetworkPrior, PriorKind};
+    let scenes: Vec<_> = ["p0", "p1", "q0", "r0"]
+        .iter()
+        .enumerate()
+        .map(|(i, n)| stripes(n, 2 * i))
+        .collect();
+    let refs: Vec<&semapp_core::dataset::Scene> = scenes.iter().collect();
+    let ll = LogLinearConfig::default();
+    let probe = stripes("probe", 5);
+    let fit = |names: &[&str]| {
+        let part: Vec<_> = refs
+            .iter()
+            .filter(|s| names.contains(&s.meta.name.as_str()))
+            .copied()
+            .collect();
+        NetworkPrior::fit(PriorKind::LogLinear, &part, Target::Occupancy, &ll)
+            .unwrap()
+            .distribution(&probe)
+            .unwrap()
+    };
+    for (by, rest) in [
+        (
+            GroupBy::Map,
+            [
+                &["p1", "q0", "r0"][..],
+                &["p0", "q0", "r0"],
+                &["p0", "p1", "r0"],
+                &["p0", "p1", "q0"],
+            ],
+        ),
+        (
+            GroupBy::Scene,
+            [
+                &["q0", "r0"][..],
+                &["q0", "r0"],
+                &["p0", "p1", "r0"],
+                &["p0", "p1", "q0"],
+            ],
+        ),
+    ] {
+        let priors =
+            NetworkPrior::cross_fitted(PriorKind::LogLinear, &refs, Target::Occupancy, &ll, by)
+                .unwrap();
+        assert_eq!(priors.len(), scenes.len());
+        for (p, names) in priors.iter().zip(rest) {
+            assert_eq!(
+                p.distribution(&probe).unwrap().data(),
+                fit(names).data(),
+                "{by:?} {names:?}"
+            );
+        }
+    }
+    // Different maps get different priors (the check above is not vacuous).
+    assert_ne!(fit(&["q0", "r0"]).data(), fit(&["p0", "p1", "r0"]).data());
+    let one_place = &refs[..2];
+    let err = NetworkPrior::cross_fitted(
+        PriorKind::ClassPrior,
+        one_place,
+        Target::Occupancy,
+        &ll,
+        GroupBy::Scene,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("p0"), "{err}");
 }
 
 #[test]
@@ -376,7 +459,13 @@ fn methods_name_their_objective() {
     let shrunk = Method::parse("semapp2/poisson+log-linear@ens2@shrink", 0.0).unwrap();
     assert_eq!(shrunk.label(), "semapp2-tiny-poisson-ll-ens2-shrink");
     assert_eq!(shrunk.run_label(1), "semapp2-tiny-poisson-ll-seed1");
+    // Cross-fitted priors train their own runs.
+    let xfit = Method::parse("semapp2/poisson+log-linear@xfit@ens2@shrink", 0.0).unwrap();
+    assert_eq!(xfit.label(), "semapp2-tiny-poisson-ll-xfit-ens2-shrink");
+    assert_eq!(xfit.run_label(1), "semapp2-tiny-poisson-ll-xfit-seed1");
     for bad in [
+        "semapp2@xfit",
+        "uniform@xfit",
         "semapp2@shrink",
         "semapp2/poisson@shrink",
         "log-linear@shrink",

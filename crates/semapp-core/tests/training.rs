@@ -58,6 +58,7 @@ fn config(kind: ModelKind, preset: &str) -> TrainConfig {
         val_stride: 8,
         loglinear: LogLinearConfig::default(),
         init: None,
+        cross_fit_prior: None,
     }
 }
 

@@ -11,7 +11,7 @@ use rand::SeedableRng;
 
 use semapp_core::baselines::{LogLinearConfig, PriorKind, RouteConfig};
 use semapp_core::crops::{CropSampler, Symmetry};
-use semapp_core::dataset::{list_scenes, Scene, Target};
+use semapp_core::dataset::{list_scenes, GroupBy, Scene, Target};
 use semapp_core::models::{device_by_name, ModelKind, ModelSpec};
 use semapp_core::objective::{Objective, TargetScale};
 use semapp_core::predict::Predictor;
@@ -75,6 +75,11 @@ pub struct TrainArgs {
     /// prediction only, not --tiled).
     #[arg(long)]
     pub routes: bool,
+    /// With a prior objective: train each map against the prior refitted without it (`map`)
+    /// or without every map of its place (`scene`: coupa0-3 are one place), as a test map's
+    /// prior never saw the test map, instead of the prior fitted on all training maps.
+    #[arg(long, value_name = "map|scene")]
+    pub cross_fit_prior: Option<GroupBy>,
     #[command(flatten)]
     pub flags: TrainingFlags,
 }
@@ -567,6 +572,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             .init
             .as_deref()
             .map(semapp_core::train::initial_weights),
+        cross_fit_prior: args.cross_fit_prior,
     };
     println!(
         "{} ({}) on {}: train {:?}, validate {:?}{}",

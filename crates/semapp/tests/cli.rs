@@ -440,6 +440,31 @@ fn train_predict_and_crossval_on_the_example_map() {
             "{weight}: a refused prediction left its directory"
         );
     }
+    // A cross-fitted prior needs a second training map to fit each one's on.
+    let mut args = vec![
+        "train",
+        "--data",
+        s(&ds),
+        "--objective",
+        "poisson+log-linear",
+        "--cross-fit-prior",
+        "map",
+        "--train-scenes",
+        "left",
+        "--val-scenes",
+        "right",
+        "--out",
+    ];
+    let lone = tmp.path().join("run-xfit");
+    args.push(s(&lone));
+    args.extend(small);
+    let o = semapp(&args);
+    assert!(
+        !o.status.success() && text(&o).contains("leaves no training map"),
+        "{}",
+        text(&o)
+    );
+    assert!(!lone.exists(), "a refused run left its directory");
     let o = semapp(&["weights", "export", "--run", s(&ds), "--out", s(&st)]);
     assert!(
         !o.status.success() && text(&o).contains("config.json"),

@@ -33,6 +33,11 @@ pub enum BaselineError {
          network using them cannot predict a map in tiles (--tiled, or any map above 2^22 cells)"
     )]
     RoutesNeedWholeMap,
+    #[error(
+        "a cross-fitted prior for {0} leaves no training map: every other training map shows the \
+         same place (cross-fit by map, or train on more places)"
+    )]
+    NothingLeftToFit(String),
     #[error(transparent)]
     Read(#[from] crate::dataset::DatasetError),
 }
@@ -250,6 +255,39 @@ impl NetworkPrior {
                 NetworkPrior::LogLinear(Box::new(LogLinear::fit(train, target, loglinear)?))
             }
         })
+    }
+
+    /// One prior per training map, each fitted on the other training maps
+    /// (`GroupBy::Map`) or on those of other places (`GroupBy::Scene`,
+    /// [`crate::dataset::scene_of`]): every map then carries the prior as
+    /// it is on a map it was not fitted on, as a test map's is, instead of
+    /// the in-sample fit a network would otherwise learn to correct.
+    pub fn cross_fitted(
+        kind: PriorKind,
+        train: &[&Scene],
+        target: Target,
+        loglinear: &LogLinearConfig,
+        by: crate::dataset::GroupBy,
+    ) -> Result<Vec<Self>, BaselineError> {
+        use crate::dataset::{scene_of, GroupBy};
+        train
+            .iter()
+            .map(|held| {
+                let name = &held.meta.name;
+                let rest: Vec<&Scene> = train
+                    .iter()
+                    .filter(|s| match by {
+                        GroupBy::Map => &s.meta.name != name,
+                        GroupBy::Scene => scene_of(&s.meta.name) != scene_of(name),
+                    })
+                    .copied()
+                    .collect();
+                if rest.is_empty() {
+                    return Err(BaselineError::NothingLeftToFit(name.clone()));
+                }
+                Self::fit(kind, &rest, target, loglinear)
+            })
+            .collect()
     }
 
     /// The baseline's own prediction (sums to 1).

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::baselines::{LogLinearConfig, PriorKind};
 use crate::crops::{CropSampler, Symmetry};
 use crate::dataset::Target;
+pub use crate::dataset::{scene_of, GroupBy};
 use crate::metrics::GroundDistance;
 use crate::models::ModelKind;
 use crate::objective::{Objective, TargetScale};
@@ -50,6 +51,11 @@ pub enum Method {
         /// with the network without it.
         #[serde(default, skip_serializing_if = "std::ops::Not::not")]
         shrink: bool,
+        /// Train each map against its prior refitted without it, grouped as
+        /// the folds are (`@xfit`, see [`crate::train::TrainConfig::cross_fit_prior`]):
+        /// its own training runs.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        cross_fit: bool,
     },
     /// Uniform prior over walkable cells.
     Uniform,
@@ -74,7 +80,9 @@ impl Method {
     /// `@seedK` (seeds start at `seed + K`), `@init=RUN` (every training
     /// starts from that run's `best.bpk` or that `.bpk` file), `@shrink`
     /// (the correction to the prior scaled by a weight chosen on the
-    /// validation maps; objectives with a prior only).
+    /// validation maps; objectives with a prior only), `@xfit` (each
+    /// training map against its prior refitted without it, or without its
+    /// place under `--group-by scene`; objectives with a prior only).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
         let mut parts = spec.split('@');
         let spec = parts.next().unwrap_or_default();
@@ -83,10 +91,12 @@ impl Method {
         let mut seed_offset = 0;
         let mut init = None;
         let mut shrink = false;
+        let mut cross_fit = false;
         for option in parts {
             match option {
                 "tta" => stitching.symmetries = Symmetry::ALL.to_vec(),
                 "shrink" => shrink = true,
+                "xfit" => cross_fit = true,
                 "taper" => stitching.taper = true,
                 o if o.starts_with("init=") && o.len() > 5 => init = Some(o[5..].to_string()),
                 o => match (
@@ -98,7 +108,7 @@ impl Method {
                     _ => {
                         return Err(ParseMethodError(format!(
                             "unknown option \"@{o}\" in \"{spec}\": use @tta, @taper, @ensN \
-                             (N >= 2 networks), @seedK, @init=RUN or @shrink"
+                             (N >= 2 networks), @seedK, @init=RUN, @shrink or @xfit"
                         )))
                     }
                 },
@@ -115,10 +125,11 @@ impl Method {
                     || members > 1
                     || seed_offset > 0
                     || init.is_some()
-                    || shrink =>
+                    || shrink
+                    || cross_fit =>
             {
                 Err(ParseMethodError(format!(
-                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init and @shrink apply to networks only"
+                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init, @shrink and @xfit apply to networks only"
                 )))
             }
             "uniform" => Ok(Method::Uniform),
@@ -126,10 +137,10 @@ impl Method {
             "log-linear" => Ok(Method::LogLinear),
             other => {
                 let kind = ModelKind::parse(other).map_err(|e| ParseMethodError(e.to_string()))?;
-                if shrink && objective.prior().is_none() {
+                if (shrink || cross_fit) && objective.prior().is_none() {
                     return Err(ParseMethodError(format!(
-                        "@shrink in \"{spec}\" scales a correction to a prior: use the objective \
-                         poisson+class-prior or poisson+log-linear"
+                        "@shrink and @xfit in \"{spec}\" concern a correction to a prior: use the \
+                         objective poisson+class-prior or poisson+log-linear"
                     )));
                 }
                 let preset = if preset.is_empty() {
@@ -151,6 +162,7 @@ impl Method {
                     seed_offset,
                     init,
                     shrink,
+                    cross_fit,
                 })
             }
         }
@@ -169,9 +181,12 @@ impl Method {
                 objective,
                 seed_offset,
                 init,
+                cross_fit,
                 ..
             } => (
-                network_label(*kind, preset, *mask_ratio, *objective) + &init_label(init),
+                network_label(*kind, preset, *mask_ratio, *objective)
+                    + &init_label(init)
+                    + if *cross_fit { "-xfit" } else { "" },
                 *seed_offset,
             ),
             other => (other.label(), 0),
@@ -198,9 +213,13 @@ impl Method {
                 seed_offset,
                 init,
                 shrink,
+                cross_fit,
             } => {
                 let mut label = network_label(*kind, preset, *mask_ratio, *objective);
                 label.push_str(&init_label(init));
+                if *cross_fit {
+                    label.push_str("-xfit");
+                }
                 if !stitching.symmetries.is_empty() {
                     label.push_str("-tta");
                 }
@@ -310,40 +329,6 @@ pub struct CrossvalConfig {
     /// validation loss).
     #[serde(default)]
     pub selection: Selection,
-}
-
-/// The unit a fold leaves out.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GroupBy {
-    /// Only the test map (the paper's leave-one-map-out).
-    #[default]
-    Map,
-    /// The test map and every other map of the same scene ([`scene_of`]).
-    Scene,
-}
-
-impl std::str::FromStr for GroupBy {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "map" => Ok(GroupBy::Map),
-            "scene" => Ok(GroupBy::Scene),
-            other => Err(format!("unknown grouping \"{other}\": use map or scene")),
-        }
-    }
-}
-
-/// The place a map shows: its name without the trailing video number
-/// (`stanford_coupa3` and `stanford_coupa0` are both `stanford_coupa`;
-/// a name without digits is its own place).
-pub fn scene_of(map: &str) -> &str {
-    let stem = map.trim_end_matches(|c: char| c.is_ascii_digit());
-    if stem.is_empty() {
-        map
-    } else {
-        stem
-    }
 }
 
 /// Serializable ground distance.

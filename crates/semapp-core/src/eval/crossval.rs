@@ -331,6 +331,7 @@ fn run_fold_at(
                 seed_offset,
                 init,
                 shrink,
+                cross_fit,
             } => {
                 let spec = ModelSpec::new(
                     *kind,
@@ -349,7 +350,8 @@ fn run_fold_at(
                     let run_dir = fold_dir.join(method.run_label(k));
                     let seed = (seed_offset + k) as u64;
                     let init = init.as_deref().map(|p| initial_weights(Path::new(p)));
-                    let tc = network_config(cfg, &spec, *objective, &train, &val, seed, init);
+                    let mut tc = network_config(cfg, &spec, *objective, &train, &val, seed, init);
+                    tc.cross_fit_prior = cross_fit.then_some(cfg.group_by);
                     let trainer = if run_dir.join("config.json").exists() {
                         Trainer::open(&run_dir, device.clone())?
                     } else {
@@ -475,6 +477,7 @@ fn network_config(
         val_stride: cfg.stride,
         loglinear: cfg.loglinear.clone(),
         init,
+        cross_fit_prior: None,
     };
     match objective {
         Objective::Paper => tc,

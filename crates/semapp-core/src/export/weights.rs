@@ -154,6 +154,7 @@ fn foreign_config(foreign: ForeignNetwork, file: &Path) -> TrainConfig {
         val_stride: 16,
         loglinear: Default::default(),
         init: None,
+        cross_fit_prior: None,
     }
 }
 
