@@ -28,9 +28,9 @@ log-linear model without routes and semapp2 on it (seed 0, 3 seeds).
 With --shrink map|scene: per map, shrink-map/ (or shrink-scene/): the
 network on the route-flow prior as trained and with its correction
 weight chosen on the validation maps (@shrink, the weights chosen), the
-same for the 3-seed ensemble where it ran, and the baselines, with exact
-Wilcoxon p of each network against each baseline and of @shrink against
-the network as trained.
+same trained against cross-fitted priors (@xfit) and for the 3-seed
+ensemble where they ran, and the baselines, with exact Wilcoxon p of each
+network against each baseline and against the network it varies.
 Standard library only.
 """
 import json
@@ -203,6 +203,8 @@ def shrink(root, proto):
     cols = [
         (NET, "network"),
         (NET + "-shrink", "network, @shrink"),
+        (NET + "-xfit", "cross-fitted prior"),
+        (NET + "-xfit-shrink", "cross-fitted, @shrink"),
         (NET + "-ens3", "3 seeds"),
         (NET + "-ens3-shrink", "3 seeds, @shrink"),
         ("log-linear", "log-linear, routes"),
@@ -227,9 +229,12 @@ def shrink(root, proto):
     for a, name in cols:
         if not a.startswith(NET):
             continue
+        # Against the baselines, and against the network it varies: without
+        # @shrink, or without the cross-fitted prior.
+        base = {a[: -len("-shrink")], a.replace("-xfit", "")} - {a}
         row = []
         for b, _ in cols:
-            if b == a or (b.startswith(NET) and not (b == a[: -len("-shrink")] and a.endswith("-shrink"))):
+            if b.startswith(NET) and b not in base:
                 row.append("")
                 continue
             d = [kl[t][b] - kl[t][a] for t in maps]
