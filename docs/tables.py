@@ -48,7 +48,7 @@ ROUTES = {
 SHRINK = {
     "semapp2-tiny-poisson-ll-shrink":
         "the same, its correction weight chosen on the validation maps (`@shrink`)",
-    "semapp2-tiny-poisson-ll-ens3-shrink": "the same, 3 seeds averaged, each with its weight",
+    "semapp2-tiny-poisson-ll-ens3": "the same network (no weight), 3 seeds averaged",
 }
 
 
