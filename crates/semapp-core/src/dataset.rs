@@ -858,6 +858,17 @@ pub enum GroupBy {
     Scene,
 }
 
+impl GroupBy {
+    /// Whether maps `a` and `b` fall in one group: the same map, or under
+    /// `Scene` two views of the same place.
+    pub fn same_group(self, a: &str, b: &str) -> bool {
+        match self {
+            GroupBy::Map => a == b,
+            GroupBy::Scene => scene_of(a) == scene_of(b),
+        }
+    }
+}
+
 impl std::str::FromStr for GroupBy {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {

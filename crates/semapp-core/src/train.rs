@@ -214,12 +214,8 @@ impl TrainConfig {
             ));
         }
         if let Some(by) = self.cross_fit_prior {
-            let place = |n: &str| match by {
-                GroupBy::Map => n.to_string(),
-                GroupBy::Scene => crate::dataset::scene_of(n).to_string(),
-            };
             for n in &self.train_scenes {
-                if self.train_scenes.iter().all(|m| place(m) == place(n)) {
+                if self.train_scenes.iter().all(|m| by.same_group(m, n)) {
                     return Err(TrainError::Prior(BaselineError::NothingLeftToFit(
                         n.clone(),
                     )));

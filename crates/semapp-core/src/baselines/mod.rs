@@ -269,17 +269,13 @@ impl NetworkPrior {
         loglinear: &LogLinearConfig,
         by: crate::dataset::GroupBy,
     ) -> Result<Vec<Self>, BaselineError> {
-        use crate::dataset::{scene_of, GroupBy};
         train
             .iter()
             .map(|held| {
                 let name = &held.meta.name;
                 let rest: Vec<&Scene> = train
                     .iter()
-                    .filter(|s| match by {
-                        GroupBy::Map => &s.meta.name != name,
-                        GroupBy::Scene => scene_of(&s.meta.name) != scene_of(name),
-                    })
+                    .filter(|s| !by.same_group(&s.meta.name, name))
                     .copied()
                     .collect();
                 if rest.is_empty() {

@@ -89,8 +89,7 @@ pub fn fold_split(
 ) -> (Vec<String>, Vec<String>) {
     let mut pool: Vec<String> = scenes
         .iter()
-        .filter(|s| s.meta.name != test)
-        .filter(|s| cfg.group_by == GroupBy::Map || scene_of(&s.meta.name) != scene_of(test))
+        .filter(|s| !cfg.group_by.same_group(&s.meta.name, test))
         .filter(|s| s.target(cfg.target).is_some())
         .filter(|s| s.meta.width >= cfg.crop_size && s.meta.height >= cfg.crop_size)
         .map(|s| s.meta.name.clone())
