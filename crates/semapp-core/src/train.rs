@@ -828,33 +828,30 @@ fn validation_kl(
     bs: usize,
     device: &Device,
 ) -> Result<f64> {
+    let map = MapPredictor {
+        net,
+        spec: &cfg.model,
+        objective: cfg.objective,
+        target_scale: cfg.target_scale,
+        device,
+        stitching: &Stitching::default(),
+        correction_weight: 1.0,
+        prior_mix: 0.0,
+    };
     let (mut total, mut n) = (0.0, 0usize);
-    let size = cfg.crops.size;
     for (s, truth) in scenes.iter().zip(truth) {
-        let sem = &s.scene.semantics;
-        let (w, h) = (sem.width().max(size), sem.height().max(size));
-        let windows = crate::crops::sliding_windows(w, h, size, cfg.val_stride)?;
-        let map = MapPredictor {
-            net,
-            spec: &cfg.model,
-            objective: cfg.objective,
-            target_scale: cfg.target_scale,
-            device,
-            stitching: &Stitching::default(),
-            correction_weight: 1.0,
-        };
-        let (raw, _) = map.assemble(sem, &windows, bs)?;
-        let grids = map.finish(&raw, s.offset.as_ref());
-        for (g, t) in grids.iter().zip(truth) {
-            total += crate::metrics::kl_divergence(
-                t.data(),
-                g.data(),
-                g.width(),
-                g.height(),
-                crate::metrics::PAPER_EPS,
-            )?;
-            n += 1;
-        }
+        let truth: Vec<(usize, &Grid)> = truth.iter().copied().enumerate().collect();
+        let windows = crate::predict::scene_windows(&s.scene, cfg.crops.size, cfg.val_stride)?;
+        let kl = map.candidate_kls(
+            &s.scene,
+            &windows,
+            bs,
+            s.offset.as_ref(),
+            &truth,
+            &[(1.0, 0.0)],
+        )?;
+        total += kl.iter().sum::<f64>();
+        n += truth.len();
     }
     Ok(total / n.max(1) as f64)
 }

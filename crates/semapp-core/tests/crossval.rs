@@ -13,7 +13,7 @@ use semapp_core::eval::crossval::{
 };
 use semapp_core::eval::report::INFO_GAIN;
 use semapp_core::objective::TargetScale;
-use semapp_core::predict::CORRECTION_WEIGHTS;
+use semapp_core::predict::{CORRECTION_WEIGHTS, PRIOR_MIXES};
 use semapp_core::train::{Recipe, Selection, TrainObserver};
 
 /// Training seeds burn's process-wide random generator: tests that train
@@ -460,6 +460,9 @@ fn methods_name_their_objective() {
     assert_eq!(shrunk.label(), "semapp2-tiny-poisson-ll-ens2-shrink");
     assert_eq!(shrunk.run_label(1), "semapp2-tiny-poisson-ll-seed1");
     // Cross-fitted priors train their own runs.
+    let mixed = Method::parse("semapp2/poisson+log-linear@mix@ens2@shrink", 0.0).unwrap();
+    assert_eq!(mixed.label(), "semapp2-tiny-poisson-ll-ens2-shrink-mix");
+    assert_eq!(mixed.run_label(1), shrunk.run_label(1));
     let xfit = Method::parse("semapp2/poisson+log-linear@xfit@ens2@shrink", 0.0).unwrap();
     assert_eq!(xfit.label(), "semapp2-tiny-poisson-ll-xfit-ens2-shrink");
     assert_eq!(xfit.run_label(1), "semapp2-tiny-poisson-ll-xfit-seed1");
@@ -469,6 +472,9 @@ fn methods_name_their_objective() {
         "semapp2@shrink",
         "semapp2/poisson@shrink",
         "log-linear@shrink",
+        "semapp2@mix",
+        "semapp2/poisson@mix",
+        "class-prior@mix",
         "semapp2@init=",
         "class-prior@init=runs/x",
         "semapp2@ens1",
@@ -498,6 +504,7 @@ fn an_ensemble_averages_its_members_and_shares_their_runs() {
         Method::parse("semapp2/poisson+log-linear", 0.0).unwrap(),
         Method::parse("semapp2/poisson+log-linear@seed1", 0.0).unwrap(),
         Method::parse("semapp2/poisson+log-linear@ens2@shrink", 0.0).unwrap(),
+        Method::parse("semapp2/poisson+log-linear@ens2@mix", 0.0).unwrap(),
     ];
     cfg.folds = vec!["a".into()];
     // Members must move away from the prior they all start at: no warm-up
@@ -546,7 +553,8 @@ fn an_ensemble_averages_its_members_and_shares_their_runs() {
     };
     assert!(seconds("semapp2-tiny-poisson-ll") < seconds("semapp2-tiny-poisson-ll-ens2"));
     // The shrunk ensemble chose one weight per member on the validation
-    // maps, from the runs above (no other run directory was made).
+    // maps, from the runs above (no other run directory was made: see the
+    // listing above).
     let shrunk = report
         .per_map
         .iter()
@@ -558,6 +566,19 @@ fn an_ensemble_averages_its_members_and_shares_their_runs() {
     }
     assert!(shrunk.seconds < seconds("semapp2-tiny-poisson-ll-ens2"));
     assert!((read("semapp2-tiny-poisson-ll-ens2-shrink").sum() - 1.0).abs() < 1e-4);
+    // So did the mixed one: one prior share per member, no weight.
+    let mixed = report
+        .per_map
+        .iter()
+        .find(|r| r.method == "semapp2-tiny-poisson-ll-ens2-mix")
+        .unwrap();
+    assert_eq!(mixed.prior_mixes.len(), 2);
+    assert!(mixed.correction_weights.is_empty());
+    for a in &mixed.prior_mixes {
+        assert!(PRIOR_MIXES.contains(a), "{a}");
+    }
+    assert!(mixed.seconds < seconds("semapp2-tiny-poisson-ll-ens2"));
+    assert!((read("semapp2-tiny-poisson-ll-ens2-mix").sum() - 1.0).abs() < 1e-4);
 }
 
 /// Folds run as separate tasks into one directory (as a Slurm array does),

@@ -383,8 +383,6 @@ fn random_correction(device: &Device) -> Predictor {
 /// or tiled.
 #[test]
 fn correction_weight_interpolates_prior_and_network_in_log_space() {
-    use semapp_core::dataset::{read_npy, write_npy, NpyRows};
-    use semapp_core::predict::TiledOptions;
     let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     let test = stripes("t", 1);
@@ -430,51 +428,91 @@ fn correction_weight_interpolates_prior_and_network_in_log_space() {
         assert!(spread < 1e-4, "weight {w}: log-offset spread {spread}");
     }
     // Tiled prediction scales the correction the same way.
-    let tmp = tempfile::tempdir().unwrap();
-    let sem_path = tmp.path().join("sem.npy");
-    write_npy(&sem_path, &[5, 32, 32], test.semantics.data()).unwrap();
-    let out = tmp.path().join("half.npy");
-    let options = TiledOptions {
-        stride: 4,
-        batch: 8,
-        strip_rows: 20,
-    };
-    random_correction(&device)
-        .with_correction_weight(0.5)
-        .unwrap()
-        .predict_tiled(
-            &mut NpyRows::open(&sem_path).unwrap(),
-            test.meta.cell_m,
-            &options,
-            std::slice::from_ref(&out),
-            &mut |_, _| {},
-        )
-        .unwrap();
-    let (_, tiled) = read_npy(&out).unwrap();
+    let tiled = tiled_occupancy(
+        &random_correction(&device)
+            .with_correction_weight(0.5)
+            .unwrap(),
+        &test,
+    );
     assert!(max_abs_diff(&tiled, q_half.data()) <= 1e-5 * q_half.max());
     // Refused: a weight that is not a number, and any weight but 1 for a
     // network without a prior.
     assert!(random_correction(&device)
         .with_correction_weight(f64::NAN)
         .is_err());
-    let cfg = config(ModelKind::Semapp2, "tiny");
-    let paper = || {
-        Predictor::new(
-            cfg.model.clone(),
-            cfg.model.init(&device).unwrap(),
-            16,
-            device.clone(),
-        )
+    assert!(without_prior(&device).with_correction_weight(0.5).is_err());
+    assert!(without_prior(&device).with_correction_weight(1.0).is_ok());
+}
+
+/// `p`'s occupancy prediction of the 32 x 32 scene `test` in strips of 20
+/// rows (16-cell windows at stride 4), as `semapp predict --tiled` makes it.
+fn tiled_occupancy(p: &Predictor, test: &Scene) -> Vec<f32> {
+    use semapp_core::dataset::{read_npy, write_npy, NpyRows};
+    use semapp_core::predict::TiledOptions;
+    let tmp = tempfile::tempdir().unwrap();
+    let sem_path = tmp.path().join("sem.npy");
+    write_npy(&sem_path, &[5, 32, 32], test.semantics.data()).unwrap();
+    let out = tmp.path().join("occupancy.npy");
+    let options = TiledOptions {
+        stride: 4,
+        batch: 8,
+        strip_rows: 20,
     };
-    assert!(paper().with_correction_weight(0.5).is_err());
-    assert!(paper().with_correction_weight(1.0).is_ok());
+    p.predict_tiled(
+        &mut NpyRows::open(&sem_path).unwrap(),
+        test.meta.cell_m,
+        &options,
+        std::slice::from_ref(&out),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    read_npy(&out).unwrap().1
+}
+
+/// An untrained network with the paper's objective: no prior to correct.
+fn without_prior(device: &Device) -> Predictor {
+    let cfg = config(ModelKind::Semapp2, "tiny");
+    Predictor::new(
+        cfg.model.clone(),
+        cfg.model.init(device).unwrap(),
+        16,
+        device.clone(),
+    )
+}
+
+/// The mean KL(P‖Q) of `q`'s whole-map occupancy predictions of `scenes`
+/// (32 x 32 stripes, 16-cell windows at stride 4), computed here as a user
+/// would, to check what a predictor reports of itself.
+fn mean_kl(q: &Predictor, scenes: &[Scene]) -> f64 {
+    use semapp_core::metrics::{kl_divergence, PAPER_EPS};
+    let windows = sliding_windows(32, 32, 16, 4).unwrap();
+    scenes
+        .iter()
+        .map(|s| {
+            let (g, _) = q.predict_scene(s, &windows, 8).unwrap();
+            let t = s.occupancy.as_ref().unwrap();
+            kl_divergence(t.data(), g[0].data(), 32, 32, PAPER_EPS).unwrap()
+        })
+        .sum::<f64>()
+        / scenes.len() as f64
+}
+
+/// The candidate with the lowest KL among `(candidate, KL)` pairs.
+fn lowest(tried: &[(f64, f64)]) -> f64 {
+    tried
+        .iter()
+        .cloned()
+        .fold(
+            (f64::NAN, f64::INFINITY),
+            |b, t| if t.1 < b.1 { t } else { b },
+        )
+        .0
 }
 
 /// The weight chosen on scenes with ground truth is the one with the lowest
 /// mean KL, and each KL it reports is the KL of that weight's prediction.
 #[test]
 fn correction_weight_is_chosen_by_kl_on_the_given_scenes() {
-    use semapp_core::metrics::{kl_divergence, PAPER_EPS};
     let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     let val = [stripes("v", 2), stripes("w", 5)];
@@ -487,27 +525,13 @@ fn correction_weight_is_chosen_by_kl_on_the_given_scenes() {
         let q = random_correction(&device)
             .with_correction_weight(w)
             .unwrap();
-        let mean: f64 = val
-            .iter()
-            .map(|s| {
-                let windows = sliding_windows(32, 32, 16, 4).unwrap();
-                let (g, _) = q.predict_scene(s, &windows, 8).unwrap();
-                let t = s.occupancy.as_ref().unwrap();
-                kl_divergence(t.data(), g[0].data(), 32, 32, PAPER_EPS).unwrap()
-            })
-            .sum::<f64>()
-            / val.len() as f64;
+        let mean = mean_kl(&q, &val);
         assert!(
             (kl - mean).abs() < 1e-9 * mean.max(1.0),
             "weight {w}: {kl} vs {mean}"
         );
     }
-    let best =
-        choice.tried.iter().cloned().fold(
-            (f64::NAN, f64::INFINITY),
-            |b, t| if t.1 < b.1 { t } else { b },
-        );
-    assert_eq!(choice.weight, best.0);
+    assert_eq!(choice.weight, lowest(&choice.tried));
     // A scene without ground truth cannot choose.
     let mut blind = stripes("x", 0);
     blind.occupancy = None;
@@ -515,6 +539,109 @@ fn correction_weight_is_chosen_by_kl_on_the_given_scenes() {
         .choose_correction_weight(&[&blind], 4, 8, &weights)
         .is_err());
     assert!(p.choose_correction_weight(&refs, 4, 8, &[]).is_err());
+}
+
+/// The prior mix `a` predicts `(1 - a) q + a q_prior`, cell by cell, with
+/// `q` the network's distribution (its correction weight applied) and
+/// `q_prior` the prior's: 0 is the network, 1 the prior, whole map or tiled.
+#[test]
+fn prior_mix_is_the_mixture_of_network_and_prior_distributions() {
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let device = Device::flex();
+    let test = stripes("t", 1);
+    let windows = sliding_windows(32, 32, 16, 4).unwrap();
+    let at = |w: f64, a: f64| {
+        random_correction(&device)
+            .with_correction_weight(w)
+            .unwrap()
+            .with_prior_mix(a)
+            .unwrap()
+            .predict_scene(&test, &windows, 8)
+            .unwrap()
+            .0
+            .remove(0)
+    };
+    let (net, prior, half) = (at(1.0, 0.0), at(0.0, 0.0), at(0.5, 0.0));
+    let (plain, _) = random_correction(&device)
+        .predict_scene(&test, &windows, 8)
+        .unwrap();
+    assert!(max_abs_diff(plain[0].data(), net.data()) < 1e-7);
+    assert!(
+        max_abs_diff(net.data(), prior.data()) > 1e-4,
+        "network and prior agree: nothing to mix"
+    );
+    assert!(max_abs_diff(at(1.0, 1.0).data(), prior.data()) < 1e-7);
+    for (q, w, a) in [(&net, 1.0, 0.3), (&half, 0.5, 0.3), (&net, 1.0, 0.05)] {
+        let got = at(w, a);
+        let want: Vec<f32> = q
+            .data()
+            .iter()
+            .zip(prior.data())
+            .map(|(&q, &p)| ((1.0 - a) * q as f64 + a * p as f64) as f32)
+            .collect();
+        assert!(
+            max_abs_diff(got.data(), &want) < 1e-7,
+            "weight {w}, mix {a}"
+        );
+        assert!((got.data().iter().map(|&v| v as f64).sum::<f64>() - 1.0).abs() < 1e-5);
+    }
+    // Tiled prediction mixes the same way.
+    let tiled = tiled_occupancy(
+        &random_correction(&device)
+            .with_correction_weight(0.5)
+            .unwrap()
+            .with_prior_mix(0.3)
+            .unwrap(),
+        &test,
+    );
+    let whole = at(0.5, 0.3);
+    assert!(max_abs_diff(&tiled, whole.data()) <= 1e-5 * whole.max());
+    // Refused: shares outside [0, 1], and any share but 0 without a prior.
+    for bad in [-0.1, 1.5, f64::NAN] {
+        assert!(
+            random_correction(&device).with_prior_mix(bad).is_err(),
+            "{bad}"
+        );
+    }
+    assert!(without_prior(&device).with_prior_mix(0.3).is_err());
+    assert!(without_prior(&device).with_prior_mix(0.0).is_ok());
+}
+
+/// The prior's share chosen on scenes with ground truth is the one with
+/// the lowest mean KL, each reported KL that share's, under the
+/// predictor's own correction weight.
+#[test]
+fn prior_mix_is_chosen_by_kl_on_the_given_scenes() {
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let device = Device::flex();
+    let val = [stripes("v", 2), stripes("w", 5)];
+    let refs: Vec<&Scene> = val.iter().collect();
+    let mixes = [0.0, 0.1, 0.5, 1.0];
+    let p = random_correction(&device)
+        .with_correction_weight(1.5)
+        .unwrap();
+    let choice = p.choose_prior_mix(&refs, 4, 8, &mixes).unwrap();
+    assert_eq!(choice.tried.len(), mixes.len());
+    for &(a, kl) in &choice.tried {
+        let q = random_correction(&device)
+            .with_correction_weight(1.5)
+            .unwrap()
+            .with_prior_mix(a)
+            .unwrap();
+        let mean = mean_kl(&q, &val);
+        assert!(
+            (kl - mean).abs() < 1e-9 * mean.max(1.0),
+            "mix {a}: {kl} vs {mean}"
+        );
+    }
+    assert_eq!(choice.mix, lowest(&choice.tried));
+    // Shares outside [0, 1], none at all, or scenes without ground truth
+    // cannot choose.
+    assert!(p.choose_prior_mix(&refs, 4, 8, &[0.0, 1.2]).is_err());
+    assert!(p.choose_prior_mix(&refs, 4, 8, &[]).is_err());
+    let mut blind = stripes("x", 0);
+    blind.occupancy = None;
+    assert!(p.choose_prior_mix(&[&blind], 4, 8, &mixes).is_err());
 }
 
 #[test]

@@ -62,7 +62,8 @@ pub struct AblationArgs {
     symmetries of the square, averaged), @taper (weight overlapping windows towards their centres), @ensN\n\
     (N networks from consecutive seeds, their distributions averaged), @seedK (seeds start at seed + K),\n\
     @init=RUN (every fold's training starts from that run's weights), @shrink (each network's correction to its\n\
-    prior scaled by the weight, of 0-1.5, with the lowest KL on the fold's validation maps), @xfit (each\n\
+    prior scaled by the weight, of 0-1.5, with the lowest KL on the fold's validation maps), @mix (each\n\
+    network's distribution mixed with its prior's, the prior's share, of 0-0.5, chosen the same way), @xfit (each\n\
     training map against its prior refitted without it, or without its place under --group-by scene), e.g.\n\
     semapp2/poisson+log-linear@ens3@tta. Variants share training runs: adding @tta to a finished run only predicts.\n\
     Every report has an information-gain column: KL(class prior) - KL(method).\n\

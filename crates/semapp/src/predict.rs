@@ -73,6 +73,13 @@ pub struct PredictArgs {
     /// prior only.
     #[arg(long, default_value = "1", value_parser = correction_weight, allow_negative_numbers = true)]
     pub correction_weight: CorrectionWeight,
+    /// Mix the predicted distribution with the run's prior: `(1 - A)`
+    /// network + `A` prior, a share between 0 (the network alone) and 1
+    /// (its prior). Hedges against cells the network rules out where
+    /// people do walk (`eval crossval`'s `@mix` chooses it on validation
+    /// maps). Runs with a prior only.
+    #[arg(long, default_value_t = 0.0, value_parser = prior_mix)]
+    pub prior_mix: f64,
     /// Windows per network call.
     #[arg(long, default_value_t = 32, value_parser = at_least_one)]
     pub batch: usize,
@@ -114,6 +121,15 @@ fn correction_weight(s: &str) -> std::result::Result<CorrectionWeight, String> {
     }
 }
 
+fn prior_mix(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(a) if (0.0..=1.0).contains(&a) => Ok(a),
+        _ => Err(format!(
+            "\"{s}\" is not a share between 0 (the network alone) and 1 (its prior)"
+        )),
+    }
+}
+
 /// Maps larger than this many cells are predicted in strips.
 const TILED_ABOVE_CELLS: usize = 1 << 22;
 
@@ -138,7 +154,9 @@ pub fn predict(args: PredictArgs) -> Result<()> {
             w
         }
     };
-    let predictor = predictor.with_correction_weight(weight)?;
+    let predictor = predictor
+        .with_correction_weight(weight)?
+        .with_prior_mix(args.prior_mix)?;
     if let (Some(d), Some(s)) = (&args.data, &args.scene) {
         let dir = d.join(s);
         let meta = SceneMeta::read(&dir)?;

@@ -391,53 +391,51 @@ fn train_predict_and_crossval_on_the_example_map() {
         serde_json::from_str(&std::fs::read_to_string(shrunk.join("correction.json")).unwrap())
             .unwrap();
     assert!(choice["weight"].as_f64().is_some(), "{choice}");
+    let predict_left = |run: &Path, flag: &str, value: &str, out: &Path| {
+        semapp(&[
+            "predict",
+            "--run",
+            s(run),
+            "--data",
+            s(&ds),
+            "--scene",
+            "left",
+            flag,
+            value,
+            "--out",
+            s(out),
+        ])
+    };
     let auto = tmp.path().join("pred-auto");
-    let o = semapp(&[
-        "predict",
-        "--run",
-        s(&shrunk),
-        "--data",
-        s(&ds),
-        "--scene",
-        "left",
-        "--correction-weight",
-        "auto",
-        "--out",
-        s(&auto),
-    ]);
+    let o = predict_left(&shrunk, "--correction-weight", "auto", &auto);
     assert!(o.status.success(), "{}", text(&o));
     assert!(
         text(&o).contains("chosen on the run's validation maps"),
         "{}",
         text(&o)
     );
-    for (weight, says) in [
-        ("auto", "correction.json"),
-        ("0.5", "corrects a prior"),
-        ("half", "neither a number nor auto"),
+    // A prior mix on the same run predicts a distribution.
+    let mixed = tmp.path().join("pred-mix");
+    let o = predict_left(&shrunk, "--prior-mix", "0.3", &mixed);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(mixed.is_dir());
+    for (flag, weight, says) in [
+        ("--correction-weight", "auto", "correction.json"),
+        ("--correction-weight", "0.5", "corrects a prior"),
+        ("--correction-weight", "half", "neither a number nor auto"),
+        ("--prior-mix", "0.3", "corrects a prior"),
+        ("--prior-mix", "1.5", "not a share between 0"),
     ] {
         let out = tmp.path().join("pred-refused");
-        let o = semapp(&[
-            "predict",
-            "--run",
-            s(&run),
-            "--data",
-            s(&ds),
-            "--scene",
-            "left",
-            "--correction-weight",
-            weight,
-            "--out",
-            s(&out),
-        ]);
+        let o = predict_left(&run, flag, weight, &out);
         assert!(
             !o.status.success() && text(&o).contains(says),
-            "{weight}: {}",
+            "{flag} {weight}: {}",
             text(&o)
         );
         assert!(
             !out.exists(),
-            "{weight}: a refused prediction left its directory"
+            "{flag} {weight}: a refused prediction left its directory"
         );
     }
     // A cross-fitted prior needs a second training map to fit each one's on.

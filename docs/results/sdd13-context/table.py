@@ -7,6 +7,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --alone stops-map METHOD
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --routes map|scene
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --shrink map|scene
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --variants FOLDER
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
@@ -31,6 +32,11 @@ weight chosen on the validation maps (@shrink, the weights chosen), the
 same trained against cross-fitted priors (@xfit) and for the 3-seed
 ensemble where they ran, and the baselines, with exact Wilcoxon p of each
 network against each baseline and against the network it varies.
+With --variants FOLDER: per map, every variant of the network on the
+route-flow prior in FOLDER's report (seeds, ensembles, @shrink, @mix),
+the correction weights and prior shares chosen, and the baselines, with
+exact Wilcoxon p of each against the baselines and against the variant
+it adds @shrink or @mix to.
 Standard library only.
 """
 import json
@@ -242,8 +248,56 @@ def shrink(root, proto):
         print("| %s better on | %s | |" % (name, " | ".join(row)))
 
 
+def variants(root, folder):
+    """Per map: every network variant of FOLDER's report beside its
+    baselines, with what @shrink and @mix chose."""
+    rep = load(root / folder)
+    nets = [s["method"] for s in rep["summary"] if s["method"].startswith(NET)]
+    cols = nets + ["log-linear", "class-prior"]
+    kl, chosen = {}, {}
+    for r in rep["per_map"]:
+        kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+        for key, tag in (("correction_weights", "w"), ("prior_mixes", "a")):
+            if r.get(key):
+                chosen.setdefault(r["test"], []).append(
+                    "%s %s %s" % (r["method"][len(NET):].lstrip("-"), tag,
+                                  "/".join("%g" % v for v in r[key])))
+    maps = sorted(kl)
+    cols = [m for m in cols if all(m in kl[t] for t in maps)]
+    name = lambda m: m[len(NET):].lstrip("-") or "network" if m.startswith(NET) else m
+    print("| map | %s | chosen (w: correction weight, a: prior share) |" % " | ".join(name(m) for m in cols))
+    print("| --- |" + " --- |" * (len(cols) + 1))
+    for t in maps:
+        print("| %s | %s | %s |" % (t.replace("stanford_", ""),
+                                    " | ".join("%.3f" % kl[t][m] for m in cols),
+                                    "; ".join(chosen.get(t, []))))
+    mean = lambda xs: sum(xs) / len(xs)
+    print("| mean | %s | |" % " | ".join("%.3f" % mean([kl[t][m] for t in maps]) for m in cols))
+    for a in nets:
+        if a not in cols:
+            continue
+        # Against the baselines, and against the variant without its last
+        # @shrink / @mix.
+        base = a
+        for suffix in ("-mix", "-shrink"):
+            if base.endswith(suffix):
+                base = base[: -len(suffix)]
+                break
+        row = []
+        for b in cols:
+            if b.startswith(NET) and (b == a or b != base):
+                row.append("")
+                continue
+            d = [kl[t][b] - kl[t][a] for t in maps]
+            row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
+        print("| %s better on | %s | |" % (name(a), " | ".join(row)))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--variants" in sys.argv:
+        variants(root, sys.argv[sys.argv.index("--variants") + 1])
+        return
     if "--shrink" in sys.argv:
         rest = sys.argv[sys.argv.index("--shrink") + 1:]
         shrink(root, rest[0] if rest and rest[0] in ("map", "scene") else "map")

@@ -51,6 +51,12 @@ pub enum Method {
         /// with the network without it.
         #[serde(default, skip_serializing_if = "std::ops::Not::not")]
         shrink: bool,
+        /// Mix each member's distribution with its prior's, the prior's
+        /// share the one with the lowest KL on the fold's validation maps
+        /// (`@mix`, see [`crate::predict::PRIOR_MIXES`]); after `@shrink`'s
+        /// weight when both are given; the training is shared.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        prior_mix: bool,
         /// Train each map against its prior refitted without it, grouped as
         /// the folds are (`@xfit`, see [`crate::train::TrainConfig::cross_fit_prior`]):
         /// its own training runs.
@@ -80,7 +86,9 @@ impl Method {
     /// `@seedK` (seeds start at `seed + K`), `@init=RUN` (every training
     /// starts from that run's `best.bpk` or that `.bpk` file), `@shrink`
     /// (the correction to the prior scaled by a weight chosen on the
-    /// validation maps; objectives with a prior only), `@xfit` (each
+    /// validation maps; objectives with a prior only), `@mix` (the
+    /// predicted distribution mixed with the prior's, its share chosen on
+    /// the validation maps; objectives with a prior only), `@xfit` (each
     /// training map against its prior refitted without it, or without its
     /// place under `--group-by scene`; objectives with a prior only).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
@@ -91,11 +99,13 @@ impl Method {
         let mut seed_offset = 0;
         let mut init = None;
         let mut shrink = false;
+        let mut prior_mix = false;
         let mut cross_fit = false;
         for option in parts {
             match option {
                 "tta" => stitching.symmetries = Symmetry::ALL.to_vec(),
                 "shrink" => shrink = true,
+                "mix" => prior_mix = true,
                 "xfit" => cross_fit = true,
                 "taper" => stitching.taper = true,
                 o if o.starts_with("init=") && o.len() > 5 => init = Some(o[5..].to_string()),
@@ -108,7 +118,7 @@ impl Method {
                     _ => {
                         return Err(ParseMethodError(format!(
                             "unknown option \"@{o}\" in \"{spec}\": use @tta, @taper, @ensN \
-                             (N >= 2 networks), @seedK, @init=RUN, @shrink or @xfit"
+                             (N >= 2 networks), @seedK, @init=RUN, @shrink, @mix or @xfit"
                         )))
                     }
                 },
@@ -126,10 +136,11 @@ impl Method {
                     || seed_offset > 0
                     || init.is_some()
                     || shrink
+                    || prior_mix
                     || cross_fit =>
             {
                 Err(ParseMethodError(format!(
-                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init, @shrink and @xfit apply to networks only"
+                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init, @shrink, @mix and @xfit apply to networks only"
                 )))
             }
             "uniform" => Ok(Method::Uniform),
@@ -137,9 +148,9 @@ impl Method {
             "log-linear" => Ok(Method::LogLinear),
             other => {
                 let kind = ModelKind::parse(other).map_err(|e| ParseMethodError(e.to_string()))?;
-                if (shrink || cross_fit) && objective.prior().is_none() {
+                if (shrink || prior_mix || cross_fit) && objective.prior().is_none() {
                     return Err(ParseMethodError(format!(
-                        "@shrink and @xfit in \"{spec}\" concern a correction to a prior: use the \
+                        "@shrink, @mix and @xfit in \"{spec}\" concern a correction to a prior: use the \
                          objective poisson+class-prior or poisson+log-linear"
                     )));
                 }
@@ -162,6 +173,7 @@ impl Method {
                     seed_offset,
                     init,
                     shrink,
+                    prior_mix,
                     cross_fit,
                 })
             }
@@ -213,6 +225,7 @@ impl Method {
                 seed_offset,
                 init,
                 shrink,
+                prior_mix,
                 cross_fit,
             } => {
                 let mut label = network_label(*kind, preset, *mask_ratio, *objective);
@@ -234,6 +247,9 @@ impl Method {
                 }
                 if *shrink {
                     label.push_str("-shrink");
+                }
+                if *prior_mix {
+                    label.push_str("-mix");
                 }
                 label
             }

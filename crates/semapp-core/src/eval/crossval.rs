@@ -41,7 +41,7 @@ use crate::io::{read_json, write_json};
 use crate::metrics::{score, speed_errors, MetricsError};
 use crate::models::{ModelKind, ModelSpec};
 use crate::objective::{Objective, TargetScale};
-use crate::predict::{PredictError, Predictor, CORRECTION_WEIGHTS};
+use crate::predict::{PredictError, Predictor, CORRECTION_WEIGHTS, PRIOR_MIXES};
 use crate::rendering::{render_comparison, render_heatmap, render_semantics};
 use crate::train::{
     initial_weights, RunState, Selection, TrainConfig, TrainError, TrainObserver, Trainer,
@@ -306,6 +306,7 @@ fn run_fold_at(
         let start = Instant::now();
         let mut curve = Vec::new();
         let mut correction_weights = Vec::new();
+        let mut prior_mixes = Vec::new();
         let prediction = match method {
             Method::Uniform if cfg.target == Target::Speed => {
                 let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
@@ -330,6 +331,7 @@ fn run_fold_at(
                 seed_offset,
                 init,
                 shrink,
+                prior_mix,
                 cross_fit,
             } => {
                 let spec = ModelSpec::new(
@@ -362,10 +364,10 @@ fn run_fold_at(
                     }
                     let mut predictor = Predictor::load(&run_dir, false, device.clone())?
                         .with_stitching(stitching.clone());
+                    // Chosen on the fold's validation maps, as the epoch
+                    // was: the test map is not looked at.
+                    let val_scenes: Vec<&Scene> = val.iter().filter_map(|n| find(n)).collect();
                     if *shrink {
-                        // Chosen on the fold's validation maps, as the
-                        // epoch was: the test map is not looked at.
-                        let val_scenes: Vec<&Scene> = val.iter().filter_map(|n| find(n)).collect();
                         let choice = predictor.choose_correction_weight(
                             &val_scenes,
                             cfg.stride,
@@ -374,6 +376,16 @@ fn run_fold_at(
                         )?;
                         correction_weights.push(choice.weight);
                         predictor = predictor.with_correction_weight(choice.weight)?;
+                    }
+                    if *prior_mix {
+                        let choice = predictor.choose_prior_mix(
+                            &val_scenes,
+                            cfg.stride,
+                            32,
+                            &PRIOR_MIXES,
+                        )?;
+                        prior_mixes.push(choice.mix);
+                        predictor = predictor.with_prior_mix(choice.mix)?;
                     }
                     let (grids, _) = predictor.predict_scene(test, &windows, 32)?;
                     let g = grids
@@ -431,6 +443,7 @@ fn run_fold_at(
             seconds: start.elapsed().as_secs_f64(),
             curve,
             correction_weights,
+            prior_mixes,
         };
         write_json(&res_path, &r)?;
         observer.on_result(&r);

@@ -139,6 +139,10 @@ pub struct MapResult {
     /// with, as chosen on the fold's validation maps.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub correction_weights: Vec<f64>,
+    /// The prior's share each member of a `@mix` network predicted with,
+    /// as chosen on the fold's validation maps.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub prior_mixes: Vec<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -78,6 +78,14 @@ pub(crate) fn prior_offsets(priors: &[NetworkPrior], scene: &Scene) -> Result<La
     Layers::stack(&grids).ok_or_else(|| PredictError::Setup("a prior for no target".into()))
 }
 
+/// Sliding windows of `crop` cells at `stride` over `scene` (a map smaller
+/// than a crop is padded to one).
+pub(crate) fn scene_windows(scene: &Scene, crop: usize, stride: usize) -> Result<Vec<CropWindow>> {
+    let sem = &scene.semantics;
+    let (w, h) = (sem.width().max(crop), sem.height().max(crop));
+    Ok(crate::crops::sliding_windows(w, h, crop, stride)?)
+}
+
 /// How window predictions become one map.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Stitching {
@@ -116,6 +124,9 @@ pub(crate) struct MapPredictor<'a> {
     /// The factor on the network's log-intensity correction (1: as trained,
     /// 0: the prior alone); see [`Predictor::with_correction_weight`].
     pub(crate) correction_weight: f32,
+    /// The prior's share in the predicted distribution (0: the network
+    /// alone); see [`Predictor::with_prior_mix`].
+    pub(crate) prior_mix: f32,
 }
 
 impl MapPredictor<'_> {
@@ -201,17 +212,63 @@ impl MapPredictor<'_> {
         Ok(())
     }
 
+    /// KL(P‖Q), summed over `truth` (each a target's index and ground truth),
+    /// of the whole-map prediction of `scene` from `windows` under
+    /// each `(correction weight, prior mix)` in `candidates`, the prior's
+    /// log-intensity being `offset`: the network runs once, each candidate
+    /// only re-weights its output.
+    pub(crate) fn candidate_kls(
+        &self,
+        scene: &Scene,
+        windows: &[CropWindow],
+        batch: usize,
+        offset: Option<&Layers>,
+        truth: &[(usize, &Grid)],
+        candidates: &[(f64, f64)],
+    ) -> Result<Vec<f64>> {
+        let (raw, _) = self.assemble(&scene.semantics, windows, batch)?;
+        candidates
+            .iter()
+            .map(|&(weight, mix)| {
+                let grids = self.finish_with(&raw, offset, weight as f32, mix as f32);
+                truth.iter().try_fold(0.0, |total, &(i, t)| {
+                    let g = &grids[i];
+                    crate::metrics::kl_divergence(
+                        t.data(),
+                        g.data(),
+                        g.width(),
+                        g.height(),
+                        crate::metrics::PAPER_EPS,
+                    )
+                    .map(|kl| total + kl)
+                    .map_err(|source| PredictError::Metrics {
+                        scene: scene.meta.name.clone(),
+                        source,
+                    })
+                })
+            })
+            .collect()
+    }
+
     /// Physical units from [`MapPredictor::assemble`]'s output: distributions
     /// summing to 1 (a softmax of the log-intensities plus the prior's
     /// `offset`, under the Poisson objective), speed in m/s.
     pub(crate) fn finish(&self, raw: &Layers, offset: Option<&Layers>) -> Vec<Grid> {
-        self.finish_weighted(raw, offset, self.correction_weight)
+        self.finish_with(raw, offset, self.correction_weight, self.prior_mix)
     }
 
     /// [`MapPredictor::finish`] with the correction scaled by `weight`
-    /// (before the prior's offset is added) instead of the predictor's own.
-    fn finish_weighted(&self, raw: &Layers, offset: Option<&Layers>, weight: f32) -> Vec<Grid> {
+    /// (before the prior's offset is added) and the prior's share `mix`
+    /// instead of the predictor's own.
+    fn finish_with(
+        &self,
+        raw: &Layers,
+        offset: Option<&Layers>,
+        weight: f32,
+        mix: f32,
+    ) -> Vec<Grid> {
         let weight = if offset.is_some() { weight as f64 } else { 1.0 };
+        let mix = if offset.is_some() { mix as f64 } else { 0.0 };
         self.spec
             .targets
             .iter()
@@ -229,7 +286,14 @@ impl MapPredictor<'_> {
                             *z += o as f64;
                         }
                     }
-                    let q = crate::baselines::loglinear::softmax(&z);
+                    let mut q = crate::baselines::loglinear::softmax(&z);
+                    if let (Some(o), true) = (offset, mix > 0.0) {
+                        let o: Vec<f64> = o.channel(i).iter().map(|&v| v as f64).collect();
+                        let prior = crate::baselines::loglinear::softmax(&o);
+                        for (q, p) in q.iter_mut().zip(prior) {
+                            *q = (1.0 - mix) * *q + mix * p;
+                        }
+                    }
                     for (v, q) in g.data_mut().iter_mut().zip(q) {
                         *v = q as f32;
                     }
@@ -257,6 +321,9 @@ pub struct Predictor {
     /// The factor on the correction to the prior (see
     /// [`Predictor::with_correction_weight`]).
     pub correction_weight: f64,
+    /// The prior's share in the predicted distribution (see
+    /// [`Predictor::with_prior_mix`]).
+    pub prior_mix: f64,
     device: Device,
 }
 
@@ -274,6 +341,30 @@ pub struct CorrectionChoice {
     pub tried: Vec<(f64, f64)>,
 }
 
+/// The prior's shares [`Predictor::choose_prior_mix`] tries by default: the
+/// network alone first (ties keep it), then more and more of its prior.
+pub const PRIOR_MIXES: [f64; 6] = [0.0, 0.05, 0.1, 0.2, 0.3, 0.5];
+
+/// What [`Predictor::choose_prior_mix`] measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PriorMixChoice {
+    /// The share with the lowest mean KL.
+    pub mix: f64,
+    /// Every share tried, with its mean KL(P‖Q) over the scenes and targets.
+    pub tried: Vec<(f64, f64)>,
+}
+
+/// The candidate with the lowest KL in `tried` (the first of equals).
+fn lowest_kl(tried: &[(f64, f64)]) -> Option<f64> {
+    tried
+        .iter()
+        .fold(None::<(f64, f64)>, |best, &(v, kl)| match best {
+            Some((_, b)) if b <= kl => best,
+            _ => Some((v, kl)),
+        })
+        .map(|(v, _)| v)
+}
+
 impl Predictor {
     /// A predictor for a network already in memory (e.g. freshly built, for
     /// benchmarks); `net` should be on `device` and in validation mode, its
@@ -288,6 +379,7 @@ impl Predictor {
             priors: Vec::new(),
             stitching: Stitching::default(),
             correction_weight: 1.0,
+            prior_mix: 0.0,
             device,
         }
     }
@@ -319,11 +411,34 @@ impl Predictor {
         Ok(self)
     }
 
+    /// Predicts `(1 - mix) q_network + mix q_prior`: the distribution the
+    /// network predicts, hedged with its prior's. Where the network is
+    /// sure nobody walks and people do, the prior keeps some mass there;
+    /// KL(P‖Q) is convex, so the mixture's is at most `(1 - mix)` the
+    /// network's plus `mix` the prior's. 0 is the network alone, 1 its
+    /// prior; speed is unchanged. Only for a run that corrects a prior.
+    pub fn with_prior_mix(mut self, mix: f64) -> Result<Self> {
+        if !(0.0..=1.0).contains(&mix) {
+            return Err(PredictError::Setup(format!(
+                "prior mix {mix}: give a share between 0 (the network alone) and 1 (its prior)"
+            )));
+        }
+        if self.priors.is_empty() && mix != 0.0 {
+            return Err(PredictError::Setup(
+                "a prior mix needs a run that corrects a prior (objective poisson+class-prior or poisson+log-linear)"
+                    .into(),
+            ));
+        }
+        self.prior_mix = mix;
+        Ok(self)
+    }
+
     /// The correction weight among `weights` with the lowest mean KL(P‖Q)
     /// of whole-map predictions (windows at `stride`) on `scenes`, which
     /// must have ground truth for every distribution target: meant for the
     /// run's validation maps, never a test map. The network runs once per
-    /// scene; each weight only re-weights its output.
+    /// scene; each weight only re-weights its output. The prior mix stays
+    /// the predictor's own.
     pub fn choose_correction_weight(
         &self,
         scenes: &[&Scene],
@@ -331,26 +446,62 @@ impl Predictor {
         batch: usize,
         weights: &[f64],
     ) -> Result<CorrectionChoice> {
-        if self.priors.is_empty() {
-            return Err(PredictError::Setup(
-                "choosing a correction weight needs a run that corrects a prior".into(),
-            ));
+        let candidates: Vec<(f64, f64)> = weights.iter().map(|&w| (w, self.prior_mix)).collect();
+        let kls = self.mean_kls(scenes, stride, batch, &candidates, "a correction weight")?;
+        let tried: Vec<(f64, f64)> = weights.iter().copied().zip(kls).collect();
+        let weight = lowest_kl(&tried).unwrap_or(1.0);
+        Ok(CorrectionChoice { weight, tried })
+    }
+
+    /// The prior's share among `mixes` with the lowest mean KL(P‖Q) on
+    /// `scenes`, as [`Predictor::choose_correction_weight`] chooses a weight
+    /// (the correction weight stays the predictor's own).
+    pub fn choose_prior_mix(
+        &self,
+        scenes: &[&Scene],
+        stride: usize,
+        batch: usize,
+        mixes: &[f64],
+    ) -> Result<PriorMixChoice> {
+        if let Some(bad) = mixes.iter().find(|m| !(0.0..=1.0).contains(*m)) {
+            return Err(PredictError::Setup(format!(
+                "prior mix {bad}: give shares between 0 and 1"
+            )));
         }
-        if scenes.is_empty() || weights.is_empty() {
-            return Err(PredictError::Setup(
-                "choosing a correction weight needs at least one scene with ground truth and one weight"
-                    .into(),
-            ));
+        let candidates: Vec<(f64, f64)> =
+            mixes.iter().map(|&m| (self.correction_weight, m)).collect();
+        let kls = self.mean_kls(scenes, stride, batch, &candidates, "a prior mix")?;
+        let tried: Vec<(f64, f64)> = mixes.iter().copied().zip(kls).collect();
+        let mix = lowest_kl(&tried).unwrap_or(0.0);
+        Ok(PriorMixChoice { mix, tried })
+    }
+
+    /// The mean KL(P‖Q) over `scenes` and their distribution targets of the
+    /// whole-map prediction with each `(correction weight, prior mix)` in
+    /// `candidates`; the network runs once per scene. `what` names the
+    /// choice in errors.
+    fn mean_kls(
+        &self,
+        scenes: &[&Scene],
+        stride: usize,
+        batch: usize,
+        candidates: &[(f64, f64)],
+        what: &str,
+    ) -> Result<Vec<f64>> {
+        if self.priors.is_empty() {
+            return Err(PredictError::Setup(format!(
+                "choosing {what} needs a run that corrects a prior"
+            )));
+        }
+        if scenes.is_empty() || candidates.is_empty() {
+            return Err(PredictError::Setup(format!(
+                "choosing {what} needs at least one scene with ground truth and one candidate"
+            )));
         }
         let map = self.map_predictor();
-        let size = self.crop_size;
-        let mut totals = vec![0.0; weights.len()];
+        let mut totals = vec![0.0; candidates.len()];
         let mut n = 0usize;
         for scene in scenes {
-            let sem = &scene.semantics;
-            let (w, h) = (sem.width().max(size), sem.height().max(size));
-            let windows = crate::crops::sliding_windows(w, h, size, stride)?;
-            let (raw, _) = map.assemble(sem, &windows, batch)?;
             let offset = prior_offsets(&self.priors, scene)?;
             let truth: Vec<(usize, &Grid)> = self
                 .spec
@@ -361,44 +512,21 @@ impl Predictor {
                 .map(|(i, &t)| {
                     scene.target(t).map(|g| (i, g)).ok_or_else(|| {
                         PredictError::Setup(format!(
-                            "scene {} has no {t} ground truth to choose a correction weight on",
+                            "scene {} has no {t} ground truth to choose {what} on",
                             scene.meta.name
                         ))
                     })
                 })
                 .collect::<Result<_>>()?;
-            for (total, &wt) in totals.iter_mut().zip(weights) {
-                let grids = map.finish_weighted(&raw, Some(&offset), wt as f32);
-                for &(i, t) in &truth {
-                    let g = &grids[i];
-                    *total += crate::metrics::kl_divergence(
-                        t.data(),
-                        g.data(),
-                        g.width(),
-                        g.height(),
-                        crate::metrics::PAPER_EPS,
-                    )
-                    .map_err(|source| PredictError::Metrics {
-                        scene: scene.meta.name.clone(),
-                        source,
-                    })?;
-                }
+            let windows = scene_windows(scene, self.crop_size, stride)?;
+            let kls =
+                map.candidate_kls(scene, &windows, batch, Some(&offset), &truth, candidates)?;
+            for (total, kl) in totals.iter_mut().zip(kls) {
+                *total += kl;
             }
             n += truth.len();
         }
-        let tried: Vec<(f64, f64)> = weights
-            .iter()
-            .zip(&totals)
-            .map(|(&w, &t)| (w, t / n.max(1) as f64))
-            .collect();
-        let weight = tried
-            .iter()
-            .fold(None::<(f64, f64)>, |best, &(w, kl)| match best {
-                Some((_, b)) if b <= kl => best,
-                _ => Some((w, kl)),
-            })
-            .map_or(1.0, |(w, _)| w);
-        Ok(CorrectionChoice { weight, tried })
+        Ok(totals.into_iter().map(|t| t / n.max(1) as f64).collect())
     }
 
     /// Chooses the correction weight of the run in `run_dir` (loaded as
@@ -474,6 +602,7 @@ impl Predictor {
             priors,
             stitching: Stitching::default(),
             correction_weight: 1.0,
+            prior_mix: 0.0,
             device,
         })
     }
@@ -507,6 +636,7 @@ impl Predictor {
             device: &self.device,
             stitching: &self.stitching,
             correction_weight: self.correction_weight as f32,
+            prior_mix: self.prior_mix as f32,
         }
     }
 

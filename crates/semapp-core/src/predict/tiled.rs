@@ -47,6 +47,14 @@ pub struct TiledSummary {
 enum Finish {
     /// `exp(v - log-partition)`: a softmax over the whole map.
     Softmax(LogSumExp),
+    /// `(1 - mix) softmax(v) + mix softmax(o)`: the network's distribution
+    /// mixed with its prior's (log-intensity `o`); each cell is staged as
+    /// the pair `(v, o)`.
+    Mixture {
+        net: LogSumExp,
+        prior: LogSumExp,
+        mix: f64,
+    },
     /// `v / Σ v`.
     Normalise { sum: f64 },
     /// As they are (speed, m/s).
@@ -54,24 +62,44 @@ enum Finish {
 }
 
 impl Finish {
-    fn add(&mut self, v: f64) {
+    /// Values staged per cell.
+    fn staged(&self) -> usize {
+        match self {
+            Finish::Mixture { .. } => 2,
+            _ => 1,
+        }
+    }
+
+    /// Adds a cell's value `v` (and its prior's log-intensity `o`, which
+    /// only a mixture keeps).
+    fn add(&mut self, v: f64, o: f64) {
         match self {
             Finish::Softmax(lse) => lse.add(v),
+            Finish::Mixture { net, prior, .. } => {
+                net.add(v);
+                prior.add(o);
+            }
             Finish::Normalise { sum } => *sum += v,
             Finish::Copy => {}
         }
     }
 
-    fn apply(&self) -> impl Fn(f64) -> f32 {
+    /// A cell's output from its staged values.
+    fn apply(&self) -> impl Fn(&[f64]) -> f32 {
         let this = *self;
         let inv = match this {
             Finish::Normalise { sum } => (1.0 / sum) as f32,
             _ => 1.0,
         };
         move |v| match this {
-            Finish::Softmax(lse) => ((v - lse.max).exp() / lse.sum) as f32,
-            Finish::Normalise { .. } => v as f32 * inv,
-            Finish::Copy => v as f32,
+            Finish::Softmax(lse) => ((v[0] - lse.max).exp() / lse.sum) as f32,
+            Finish::Mixture { net, prior, mix } => {
+                let q = (v[0] - net.max).exp() / net.sum;
+                let p = (v[1] - prior.max).exp() / prior.sum;
+                ((1.0 - mix) * q + mix * p) as f32
+            }
+            Finish::Normalise { .. } => v[0] as f32 * inv,
+            Finish::Copy => v[0] as f32,
         }
     }
 }
@@ -197,8 +225,16 @@ impl Predictor {
             .spec
             .targets
             .iter()
-            .map(|&t| match (t, self.objective) {
+            .enumerate()
+            .map(|(i, &t)| match (t, self.objective) {
                 (Target::Speed, _) => Finish::Copy,
+                (_, Objective::Poisson { .. }) if i < priors.len() && self.prior_mix > 0.0 => {
+                    Finish::Mixture {
+                        net: LogSumExp::default(),
+                        prior: LogSumExp::default(),
+                        mix: self.prior_mix,
+                    }
+                }
                 (_, Objective::Poisson { .. }) => Finish::Softmax(LogSumExp::default()),
                 _ => Finish::Normalise { sum: 0.0 },
             })
@@ -253,16 +289,17 @@ impl Predictor {
                     for r in 0..r1 - r0 {
                         for k in 0..width {
                             let raw = means[(r * pw + k) * targets + t] as f64;
+                            let o = offsets.get(t).map_or(0.0, |o| o[r * width + k] as f64);
                             let v = match (self.spec.targets[t], offsets.get(t)) {
                                 (Target::Speed, _) => raw * SPEED_SCALE_MPS as f64,
-                                (_, Some(o)) => {
-                                    self.correction_weight * raw + o[r * width + k] as f64
-                                }
+                                (_, Some(_)) => self.correction_weight * raw + o,
                                 (_, None) => raw,
                             };
-                            fin.add(v);
-                            out.write_all(&v.to_le_bytes())
-                                .map_err(|e| PredictError::Io(at(&outputs[t])(e)))?;
+                            fin.add(v, o);
+                            for x in [v, o].iter().take(fin.staged()) {
+                                out.write_all(&x.to_le_bytes())
+                                    .map_err(|e| PredictError::Io(at(&outputs[t])(e)))?;
+                            }
                         }
                     }
                 }
@@ -285,10 +322,14 @@ impl Predictor {
                     .writer(BufWriter::new(dst))
                     .begin_nd()?;
                 let mut src = BufReader::new(&mut file);
-                let mut buf = [0u8; 8];
+                let (mut buf, mut cell) = ([0u8; 8], [0.0f64; 2]);
+                let staged = fin.staged();
                 for _ in 0..width * height {
-                    src.read_exact(&mut buf)?;
-                    w.push(&value(f64::from_le_bytes(buf)))?;
+                    for x in &mut cell[..staged] {
+                        src.read_exact(&mut buf)?;
+                        *x = f64::from_le_bytes(buf);
+                    }
+                    w.push(&value(&cell[..staged]))?;
                 }
                 w.finish()
             })?;
