@@ -8,7 +8,8 @@ The results table comes from the leave-one-map-out and leave-one-scene-out
 reports of docs/results/sdd13-context/ (new recipe and baselines, the same
 with route flow from routes-map/ and routes-scene/, the networks on it with
 a correction weight chosen on validation maps from shrink-map/ and
-shrink-scene/, and MAE-semapp2 with the
+shrink-scene/, the 3-seed ensemble without siblings from ens-scene/,
+and MAE-semapp2 with the
 new recipe from its mae-map/ and mae-scene/ folders) and the
 paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-map-out
 only); the benchmark table from bench/results/latest.json. Each goes between
@@ -119,11 +120,14 @@ def results_table():
     for m in ROUTES:
         if m != "log-linear":
             routes_row(m)
-    shrink, shrink_scene = (load(CONTEXT / "shrink-map/report.json"),
-                            load(CONTEXT / "shrink-scene/report.json"))
+    shrink, shrink_scene, ens_scene = (load(CONTEXT / "shrink-map/report.json"),
+                                       load(CONTEXT / "shrink-scene/report.json"),
+                                       load(CONTEXT / "ens-scene/report.json"))
     for m in SHRINK:
-        if any(r is not None and m in methods(r) for r in (shrink, shrink_scene)):
-            rows.append("| " + " | ".join([SHRINK[m]] + cell(shrink, m) + cell(shrink_scene, m)) + " |")
+        # Leave-one-scene-out, the ensemble ran in its own folder.
+        scene = next((r for r in (shrink_scene, ens_scene) if r is not None and m in methods(r)), None)
+        if any(r is not None and m in methods(r) for r in (shrink, scene)):
+            rows.append("| " + " | ".join([SHRINK[m]] + cell(shrink, m) + cell(scene, m)) + " |")
     # Other networks with the new recipe, run leave-one-map-out on their own.
     mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")
     for m in methods(mae) if mae is not None else []:

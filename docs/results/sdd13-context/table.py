@@ -7,7 +7,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --alone stops-map METHOD
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --routes map|scene
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --shrink map|scene
-    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --variants FOLDER
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --variants FOLDER [VARIANT ...]
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
@@ -32,8 +32,9 @@ weight chosen on the validation maps (@shrink, the weights chosen), the
 same trained against cross-fitted priors (@xfit) and for the 3-seed
 ensemble where they ran, and the baselines, with exact Wilcoxon p of each
 network against each baseline and against the network it varies.
-With --variants FOLDER: per map, every variant of the network on the
-route-flow prior in FOLDER's report (seeds, ensembles, @shrink, @mix),
+With --variants FOLDER [VARIANT ...]: per map, every variant of the
+network on the route-flow prior in FOLDER's report (seeds, ensembles,
+@shrink, @mix; or only the VARIANTs named, e.g. `network mix ens3`),
 the correction weights and prior shares chosen, and the baselines, with
 exact Wilcoxon p of each against the baselines and against the variant
 it adds @shrink or @mix to.
@@ -248,17 +249,19 @@ def shrink(root, proto):
         print("| %s better on | %s | |" % (name, " | ".join(row)))
 
 
-def variants(root, folder):
-    """Per map: every network variant of FOLDER's report beside its
-    baselines, with what @shrink and @mix chose."""
+def variants(root, folder, only=()):
+    """Per map: the network variants of FOLDER's report (all, or those
+    named in `only`) beside its baselines, with what @shrink and @mix chose."""
     rep = load(root / folder)
     nets = [s["method"] for s in rep["summary"] if s["method"].startswith(NET)]
+    if only:
+        nets = [m for m in nets if (m[len(NET):].lstrip("-") or "network") in only]
     cols = nets + ["log-linear", "class-prior"]
     kl, chosen = {}, {}
     for r in rep["per_map"]:
         kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
         for key, tag in (("correction_weights", "w"), ("prior_mixes", "a")):
-            if r.get(key):
+            if r.get(key) and r["method"] in nets:
                 chosen.setdefault(r["test"], []).append(
                     "%s %s %s" % (r["method"][len(NET):].lstrip("-"), tag,
                                   "/".join("%g" % v for v in r[key])))
@@ -296,7 +299,8 @@ def variants(root, folder):
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
     if "--variants" in sys.argv:
-        variants(root, sys.argv[sys.argv.index("--variants") + 1])
+        rest = sys.argv[sys.argv.index("--variants") + 1:]
+        variants(root, rest[0], rest[1:])
         return
     if "--shrink" in sys.argv:
         rest = sys.argv[sys.argv.index("--shrink") + 1:]
