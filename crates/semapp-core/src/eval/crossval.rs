@@ -33,7 +33,7 @@ use super::report::{CrossvalReport, MapResult, MetricRow};
 use crate::baselines::{
     mean_speed_prior, uniform_walkable_prior, BaselineError, ClassPrior, LogLinear,
 };
-use crate::crops::{scene_seed, sliding_windows, CropSampler};
+use crate::crops::{scene_seed, CropSampler};
 use crate::dataset::{read_npy, write_npy, Scene, Target};
 use crate::grid::Grid;
 use crate::io::at as io;
@@ -41,7 +41,7 @@ use crate::io::{read_json, write_json};
 use crate::metrics::{score, speed_errors, MetricsError};
 use crate::models::{ModelKind, ModelSpec};
 use crate::objective::{Objective, TargetScale};
-use crate::predict::{PredictError, Predictor, CORRECTION_WEIGHTS, PRIOR_MIXES};
+use crate::predict::{scene_windows, PredictError, Predictor, CORRECTION_WEIGHTS, PRIOR_MIXES};
 use crate::rendering::{render_comparison, render_heatmap, render_semantics};
 use crate::train::{
     initial_weights, RunState, Selection, TrainConfig, TrainError, TrainObserver, Trainer,
@@ -343,9 +343,10 @@ fn run_fold_at(
                     cfg.patch,
                     *mask_ratio,
                 )?;
-                let size = cfg.crop_size;
-                let (w, h) = (test.meta.width.max(size), test.meta.height.max(size));
-                let windows = sliding_windows(w, h, size, cfg.stride)?;
+                let windows = scene_windows(test, cfg.crop_size, cfg.stride)?;
+                // @shrink and @mix choose on the fold's validation maps, as
+                // the epoch was chosen: the test map is not looked at.
+                let val_scenes: Vec<&Scene> = val.iter().filter_map(|n| find(n)).collect();
                 let mut mean: Option<Grid> = None;
                 for k in 0..*members {
                     let run_dir = fold_dir.join(method.run_label(k));
@@ -364,9 +365,6 @@ fn run_fold_at(
                     }
                     let mut predictor = Predictor::load(&run_dir, false, device.clone())?
                         .with_stitching(stitching.clone());
-                    // Chosen on the fold's validation maps, as the epoch
-                    // was: the test map is not looked at.
-                    let val_scenes: Vec<&Scene> = val.iter().filter_map(|n| find(n)).collect();
                     if *shrink {
                         let choice = predictor.choose_correction_weight(
                             &val_scenes,
