@@ -10,7 +10,6 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use semapp_core::crops::sliding_windows;
 use semapp_core::dataset::Scene;
 use semapp_core::metrics::{score, GroundDistance};
 use semapp_core::models::Device;
@@ -21,9 +20,7 @@ fn run(run: PathBuf, dataset: PathBuf, scene: &str) -> Result<(), Box<dyn std::e
     let scene = Scene::read(&dataset.join(scene))?;
     // Windows of the crop size the model was trained on, overlapping by
     // three quarters; maps smaller than a window are zero-padded.
-    let size = predictor.crop_size;
-    let (w, h) = (scene.meta.width.max(size), scene.meta.height.max(size));
-    let windows = sliding_windows(w, h, size, (size / 4).max(1))?;
+    let windows = predictor.scene_windows(&scene, (predictor.crop_size / 4).max(1))?;
     let (grids, coverage) = predictor.predict_scene(&scene, &windows, 32)?;
     println!(
         "{}: {} windows, coverage {:.1}%",

@@ -62,42 +62,73 @@ pub enum Objective {
     /// starts at zero, so the untrained network is the prior exactly.
     /// Distributions only (not speed).
     Poisson { prior: Option<PriorKind> },
+    /// Speed only: a linear head `r` (speed / [`SPEED_SCALE_MPS`], no upper
+    /// bound) and the mean absolute error over the cells where the ground
+    /// truth saw someone pass ([`mae_loss`]), the cells and the error speed
+    /// is scored by; its optimum in each cell is the median speed there.
+    /// With a `prior` the network predicts a correction, `r = s_prior + f(x)`,
+    /// `f`'s last layer starting at zero, as under `Poisson`.
+    Mae { prior: Option<PriorKind> },
 }
 
 impl Objective {
     pub fn prior(self) -> Option<PriorKind> {
         match self {
             Objective::Paper => None,
-            Objective::Poisson { prior } => prior,
+            Objective::Poisson { prior } | Objective::Mae { prior } => prior,
+        }
+    }
+
+    /// Whether the objective models distributions (`Poisson`), speed
+    /// (`Mae`), or either (the paper's).
+    pub fn fits(self, target: Target) -> bool {
+        match self {
+            Objective::Paper => true,
+            Objective::Poisson { .. } => target.is_distribution(),
+            Objective::Mae { .. } => !target.is_distribution(),
         }
     }
 }
 
 impl std::str::FromStr for Objective {
     type Err = String;
-    /// `paper`, `poisson`, `poisson+class-prior` or `poisson+log-linear`.
+    /// `paper`, `poisson`, `poisson+class-prior`, `poisson+log-linear`, and
+    /// the same three for `mae` (speed).
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s.split_once('+') {
             None if s == "paper" => Ok(Objective::Paper),
             None if s == "poisson" => Ok(Objective::Poisson { prior: None }),
+            None if s == "mae" => Ok(Objective::Mae { prior: None }),
             Some(("poisson", prior)) => Ok(Objective::Poisson {
                 prior: Some(prior.parse()?),
             }),
+            Some(("mae", prior)) => Ok(Objective::Mae {
+                prior: Some(prior.parse()?),
+            }),
             _ => Err(format!(
-                "unknown objective \"{s}\": use paper, poisson, poisson+class-prior or \
-                 poisson+log-linear"
+                "unknown objective \"{s}\": use paper, poisson, poisson+class-prior, \
+                 poisson+log-linear (distributions), or mae, mae+class-prior, mae+log-linear \
+                 (speed)"
             )),
         }
     }
 }
 
 /// Scales one scene's target grid into training values (see [`TargetScale`]).
-pub fn scale_target(grid: &Grid, target: Target, scale: TargetScale) -> Grid {
+/// Speed is divided by [`SPEED_SCALE_MPS`] whatever `scale` says, and
+/// capped at 1 only under the paper's objective, whose sigmoid reaches no
+/// more.
+pub fn scale_target(grid: &Grid, target: Target, scale: TargetScale, objective: Objective) -> Grid {
     let mut g = grid.clone();
     if target == Target::Speed {
+        let cap = if objective == Objective::Paper {
+            1.0
+        } else {
+            f32::INFINITY
+        };
         g.data_mut()
             .iter_mut()
-            .for_each(|v| *v = (*v / SPEED_SCALE_MPS).clamp(0.0, 1.0));
+            .for_each(|v| *v = (*v / SPEED_SCALE_MPS).clamp(0.0, cap));
         return g;
     }
     match scale {
@@ -139,7 +170,7 @@ pub(crate) fn output(
 ) -> Tensor<4> {
     match objective {
         Objective::Paper => net.forward(x, mask),
-        Objective::Poisson { .. } => {
+        Objective::Poisson { .. } | Objective::Mae { .. } => {
             let z = net.log_intensity(x, mask);
             match offset {
                 Some(o) => z + o,
@@ -160,8 +191,17 @@ pub fn poisson_loss(z: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
     (z.clone().exp() - target * z).mean()
 }
 
-/// The loss of a batch under `objective`: [`poisson_loss`], or the paper's
-/// ([`loss`]).
+/// The mean absolute error of predicted speeds `r` against targets `y`
+/// over the cells with `y > 0` (someone passed; elsewhere speed is
+/// undefined and not scored). A batch with no such cell has loss 0.
+pub fn mae_loss(r: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
+    let seen = target.clone().greater_elem(0.0).float();
+    let cells = seen.clone().sum().clamp_min(1.0);
+    ((r - target).abs() * seen).sum() / cells
+}
+
+/// The loss of a batch under `objective`: [`poisson_loss`], [`mae_loss`],
+/// or the paper's ([`loss`]).
 pub fn objective_loss(
     objective: Objective,
     kind: ModelKind,
@@ -171,6 +211,7 @@ pub fn objective_loss(
     match objective {
         Objective::Paper => loss(kind, pred, target),
         Objective::Poisson { .. } => poisson_loss(pred, target),
+        Objective::Mae { .. } => mae_loss(pred, target),
     }
 }
 
@@ -229,20 +270,68 @@ mod tests {
     #[test]
     fn target_scales_by_hand_and_sqrt_round_trips() {
         let g = Grid::from_vec(2, 2, vec![0.0, 0.1, 0.4, 0.5]).unwrap();
-        let mean = scale_target(&g, Target::Occupancy, TargetScale::Mean);
+        let paper = Objective::Paper;
+        let mean = scale_target(&g, Target::Occupancy, TargetScale::Mean, paper);
         assert_eq!(mean.data(), &[0.0, 0.4, 1.6, 2.0]);
-        let max = scale_target(&g, Target::Occupancy, TargetScale::Max);
+        let max = scale_target(&g, Target::Occupancy, TargetScale::Max, paper);
         assert_eq!(max.data(), &[0.0, 0.2, 0.8, 1.0]);
-        let sum = scale_target(&g, Target::Occupancy, TargetScale::Sum);
+        let sum = scale_target(&g, Target::Occupancy, TargetScale::Sum, paper);
         assert!((sum.sum() - 1.0).abs() < 1e-6);
-        let sqrt = scale_target(&g, Target::Occupancy, TargetScale::SqrtMax);
+        let sqrt = scale_target(&g, Target::Occupancy, TargetScale::SqrtMax, paper);
         assert!((sqrt.data()[1] - 0.2f32.sqrt()).abs() < 1e-6);
         for (a, b) in sqrt.data().iter().zip(max.data()) {
             assert!((TargetScale::SqrtMax.unscale(*a) - b).abs() < 1e-6);
         }
-        // Speed keeps its own scale whatever the distribution scale.
-        let speed = Grid::from_vec(1, 1, vec![1.5]).unwrap();
-        let s = scale_target(&speed, Target::Speed, TargetScale::SqrtMax);
-        assert_eq!(s.data(), &[0.5]);
+        // Speed keeps its own scale whatever the distribution scale, capped
+        // at the sigmoid's 1 only under the paper's objective.
+        let speed = Grid::from_vec(3, 1, vec![1.5, 0.0, 7.5]).unwrap();
+        let s = scale_target(&speed, Target::Speed, TargetScale::SqrtMax, paper);
+        assert_eq!(s.data(), &[0.5, 0.0, 1.0]);
+        let mae = Objective::Mae { prior: None };
+        let s = scale_target(&speed, Target::Speed, TargetScale::Max, mae);
+        assert_eq!(s.data(), &[0.5, 0.0, 2.5]);
+    }
+
+    /// The MAE loss by hand: only cells someone passed count, each by its
+    /// absolute error; in a cell it is smallest at the target (the median of
+    /// one value), and a batch nobody crossed costs nothing.
+    #[test]
+    fn mae_loss_scores_the_cells_someone_passed() {
+        let device = Device::flex();
+        let t =
+            |v: &[f32]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 1, 2, 2]), &device);
+        let y = [0.5f32, 0.0, 1.5, 0.25];
+        let at = |r: &[f32], y: &[f32]| mae_loss(t(r), t(y)).into_scalar::<f32>();
+        // |0.7 - 0.5| + |1.0 - 1.5| + |0.25 - 0.25| over 3 cells; cell 1 unseen.
+        let r = [0.7f32, 9.0, 1.0, 0.25];
+        assert!((at(&r, &y) - 0.7 / 3.0).abs() < 1e-6);
+        let mut elsewhere = r;
+        elsewhere[1] = -4.0;
+        assert_eq!(at(&elsewhere, &y), at(&r, &y));
+        assert_eq!(at(&y, &y), 0.0);
+        for d in [-0.1f32, 0.1] {
+            let mut off = y;
+            off[2] += d;
+            assert!(at(&off, &y) > 0.0);
+        }
+        assert_eq!(at(&r, &[0.0; 4]), 0.0);
+    }
+
+    #[test]
+    fn objectives_parse_and_fit_their_targets() {
+        let mae: Objective = "mae+log-linear".parse().unwrap();
+        assert_eq!(
+            mae,
+            Objective::Mae {
+                prior: Some(PriorKind::LogLinear)
+            }
+        );
+        assert_eq!("mae".parse(), Ok(Objective::Mae { prior: None }));
+        assert!(mae.fits(Target::Speed) && !mae.fits(Target::Occupancy));
+        let poisson: Objective = "poisson+class-prior".parse().unwrap();
+        assert!(poisson.fits(Target::Stops) && !poisson.fits(Target::Speed));
+        assert!(Objective::Paper.fits(Target::Speed));
+        let err = "mse".parse::<Objective>().unwrap_err();
+        assert!(err.contains("mae+log-linear"), "{err}");
     }
 }

@@ -209,7 +209,7 @@ impl TrainConfig {
         }
         if self.cross_fit_prior.is_some() && self.objective.prior().is_none() {
             return Err(TrainError::Setup(
-                "a cross-fitted prior needs an objective with a prior (poisson+class-prior or poisson+log-linear)"
+                "a cross-fitted prior needs an objective with a prior (poisson+class-prior, poisson+log-linear, mae+class-prior or mae+log-linear)"
                     .into(),
             ));
         }
@@ -228,13 +228,23 @@ impl TrainConfig {
             ));
         }
         let all_distributions = self.model.targets.iter().all(|t| t.is_distribution());
+        if let Some(t) = self
+            .model
+            .targets
+            .iter()
+            .find(|&&t| !self.objective.fits(t))
+        {
+            return Err(TrainError::Setup(match self.objective {
+                Objective::Mae { .. } => format!(
+                    "the MAE objective models speed, not {t} (use a Poisson objective for distributions)"
+                ),
+                _ => format!(
+                    "the Poisson objective models distributions (occupancy, dwell, stops), not {t} \
+                     (use an MAE objective for speed)"
+                ),
+            }));
+        }
         if let Objective::Poisson { .. } = self.objective {
-            if !all_distributions {
-                return Err(TrainError::Setup(
-                    "the Poisson objective models distributions (occupancy, dwell, stops), not speed"
-                        .into(),
-                ));
-            }
             if self.target_scale != TargetScale::Mean {
                 return Err(TrainError::Setup(
                     "the Poisson objective needs targets scaled to mean 1 per map (target scale \"mean\")"
@@ -284,6 +294,9 @@ pub struct RunState {
     /// kept; `best_epoch` 0 means no epoch did, and `best.bpk` is the prior.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prior_val_kl: Option<f64>,
+    /// The same under the MAE objective (speed), by validation loss.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_val_loss: Option<f64>,
 }
 
 /// Progress callbacks, so that the library stays free of terminal output.
@@ -304,18 +317,13 @@ struct PreparedScene {
     offset: Option<Layers>,
 }
 
-fn prepare(
-    scene: &Scene,
-    targets: &[Target],
-    scale: TargetScale,
-    priors: &[NetworkPrior],
-) -> Result<PreparedScene> {
+fn prepare(scene: &Scene, cfg: &TrainConfig, priors: &[NetworkPrior]) -> Result<PreparedScene> {
     let mut s = scene.clone();
-    for &t in targets {
+    for &t in &cfg.model.targets {
         let g = scene.target(t).ok_or_else(|| {
             TrainError::Setup(format!("scene {} has no {t} ground truth", scene.meta.name))
         })?;
-        let scaled = scale_target(g, t, scale);
+        let scaled = scale_target(g, t, cfg.target_scale, cfg.objective);
         match t {
             Target::Occupancy => s.occupancy = Some(scaled),
             Target::Dwell => s.dwell = Some(scaled),
@@ -621,12 +629,12 @@ impl Trainer {
             .train_scenes
             .iter()
             .zip(&train_priors)
-            .map(|(n, p)| prepare(find(n)?, &spec.targets, cfg.target_scale, p))
+            .map(|(n, p)| prepare(find(n)?, cfg, p))
             .collect::<Result<_>>()?;
         let val: Vec<PreparedScene> = cfg
             .val_scenes
             .iter()
-            .map(|n| prepare(find(n)?, &spec.targets, cfg.target_scale, &priors))
+            .map(|n| prepare(find(n)?, cfg, &priors))
             .collect::<Result<_>>()?;
         let val_truth: Vec<Vec<&Grid>> = cfg
             .val_scenes
@@ -670,6 +678,7 @@ impl Trainer {
             history: Vec::new(),
             stopped_early: false,
             prior_val_kl: None,
+            prior_val_loss: None,
         });
         let (mut net, mut optim) = if state.epochs_done > 0 {
             let net = Network::load(spec, &self.dir.join("last.bpk"), &device)?;
@@ -708,6 +717,17 @@ impl Trainer {
             let kl = validation_kl(&net.valid(), cfg, &val, &val_truth, bs, &self.device)?;
             state.prior_val_kl = Some(kl);
             state.best_val = kl;
+            save_net(&net, &self.dir.join("best.bpk"))?;
+        } else if state.epochs_done == 0
+            && !priors.is_empty()
+            && matches!(cfg.objective, Objective::Mae { .. })
+            && !val_refs.is_empty()
+        {
+            // The speed prior is a candidate too: training must beat its
+            // validation error to be kept.
+            let loss = evaluate(&net.valid(), cfg, &val, &val_refs, bs, &self.device)?;
+            state.prior_val_loss = Some(loss);
+            state.best_val = loss;
             save_net(&net, &self.dir.join("best.bpk"))?;
         }
         while state.epochs_done < cfg.recipe.epochs.min(stop_after) && !state.stopped_early {

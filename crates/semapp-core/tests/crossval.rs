@@ -166,25 +166,27 @@ fn a_family_without_results_may_get_its_own_recipe() {
     assert!(run_crossval(&with_cnn, &scenes, tmp.path(), Device::flex(), &Quiet).is_err());
 }
 
+/// Pavement is walked at 1.4 m/s everywhere, terrain at 0.7 m/s on a
+/// third of its cells and never elsewhere.
+fn with_speed(name: &str, offset: usize) -> semapp_core::dataset::Scene {
+    let mut s = stripes(name, offset);
+    let (w, h) = (s.meta.width, s.meta.height);
+    let mut speed = semapp_core::grid::Grid::zeros(w, h);
+    for i in 0..w * h {
+        if s.semantics.channel(0)[i] > 0.5 {
+            speed.data_mut()[i] = 1.4;
+        } else if i % 3 == 0 {
+            speed.data_mut()[i] = 0.7;
+        }
+    }
+    s.speed = Some(speed);
+    s
+}
+
 #[test]
 fn speed_is_scored_in_metres_per_second_where_people_passed() {
-    // Pavement is walked at 1.4 m/s everywhere, terrain at 0.7 m/s on a
-    // third of its cells and never elsewhere: the class prior is exact on
-    // the observed cells, the mean-speed baseline is not.
-    let with_speed = |name: &str, offset: usize| {
-        let mut s = stripes(name, offset);
-        let (w, h) = (s.meta.width, s.meta.height);
-        let mut speed = semapp_core::grid::Grid::zeros(w, h);
-        for i in 0..w * h {
-            if s.semantics.channel(0)[i] > 0.5 {
-                speed.data_mut()[i] = 1.4;
-            } else if i % 3 == 0 {
-                speed.data_mut()[i] = 0.7;
-            }
-        }
-        s.speed = Some(speed);
-        s
-    };
+    // The class prior is exact on the observed cells, the mean-speed
+    // baseline is not.
     let scenes = vec![with_speed("a", 0), with_speed("b", 3), with_speed("c", 6)];
     let tmp = tempfile::tempdir().unwrap();
     let mut cfg = config();
@@ -211,6 +213,73 @@ fn speed_is_scored_in_metres_per_second_where_people_passed() {
     assert_eq!(report.pairwise[0].b_wins, 3);
     let md = std::fs::read_to_string(tmp.path().join("report.md")).unwrap();
     assert!(md.contains("speed MAE (m/s)"), "{md}");
+}
+
+/// Speed networks (the MAE objective, alone or correcting a speed prior)
+/// cross-validate beside the speed baselines, and the test map's speed
+/// never reaches them; objectives that do not model speed, and choices by
+/// KL, are refused before anything is written.
+#[test]
+fn speed_networks_never_see_the_test_map_speed() {
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let mut cfg = config();
+    cfg.target = Target::Speed;
+    cfg.selection = Selection::ValLoss;
+    cfg.methods = vec![
+        Method::ClassPrior,
+        Method::parse("semapp2/mae", 0.0).unwrap(),
+        Method::parse("semapp2/mae+class-prior", 0.0).unwrap(),
+        Method::parse("semapp2/mae+log-linear", 0.0).unwrap(),
+    ];
+    cfg.folds = vec!["a".into()];
+    cfg.vit_recipe.epochs = 1;
+    let scenes = vec![
+        with_speed("a", 0),
+        with_speed("b", 3),
+        with_speed("c", 6),
+        with_speed("d", 8),
+    ];
+    let mut altered = scenes.clone();
+    // On "a", pavement is crossed at 2.5 m/s instead.
+    for v in altered[0].speed.as_mut().unwrap().data_mut() {
+        if *v > 1.0 {
+            *v = 2.5;
+        }
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
+    let r1 = run_crossval(&cfg, &scenes, &one, Device::flex(), &Quiet).unwrap();
+    let r2 = run_crossval(&cfg, &altered, &two, Device::flex(), &Quiet).unwrap();
+    for m in &cfg.methods {
+        let label = m.label();
+        let p1 = read_prediction(&one, "a", &label).unwrap();
+        let p2 = read_prediction(&two, "a", &label).unwrap();
+        assert_eq!(p1.data(), p2.data(), "{label}: the prediction moved");
+        let mae = |r: &semapp_core::eval::report::CrossvalReport| {
+            r.per_map
+                .iter()
+                .find(|x| x.method == label)
+                .unwrap()
+                .metrics
+                .get("speed_mae_mps")
+                .unwrap()
+        };
+        assert!((mae(&r1) - mae(&r2)).abs() > 1e-3, "{label}");
+    }
+    assert!(one.join("folds/a/semapp2-tiny-mae-ll/prior.json").is_file());
+    for (target, method) in [
+        (Target::Speed, "semapp2/poisson+log-linear"),
+        (Target::Speed, "semapp2/mae+log-linear@shrink"),
+        (Target::Speed, "semapp2/mae+class-prior@mix"),
+        (Target::Occupancy, "semapp2/mae"),
+    ] {
+        let mut bad = cfg.clone();
+        bad.target = target;
+        bad.methods = vec![Method::ClassPrior, Method::parse(method, 0.0).unwrap()];
+        let out = tmp.path().join("refused");
+        let err = run_crossval(&bad, &scenes, &out, Device::flex(), &Quiet).unwrap_err();
+        assert!(!out.exists(), "{method} on {target}: {err}");
+    }
 }
 
 /// Nothing about a test map but its semantics reaches what is fitted for
@@ -428,6 +497,12 @@ fn methods_name_their_objective() {
         label("semapp/poisson+log-linear"),
         "semapp-cnn31-poisson-ll"
     );
+    assert_eq!(label("semapp2/mae"), "semapp2-tiny-mae");
+    assert_eq!(label("semapp/mae+class-prior"), "semapp-cnn31-mae-cp");
+    assert_eq!(
+        label("semapp2/mae+log-linear@ens2"),
+        "semapp2-tiny-mae-ll-ens2"
+    );
     assert_eq!(label("log-linear"), "log-linear");
     // Stitching, ensembles and seeds: new labels over the same training runs.
     assert_eq!(
@@ -486,6 +561,8 @@ fn methods_name_their_objective() {
         "semapp2/mse",
         "semapp2/poisson+uniform",
         "semapp2/poisson+",
+        "semapp2/mae@shrink",
+        "semapp2/mae+",
         "lstm",
     ] {
         assert!(Method::parse(bad, 0.0).is_err(), "{bad}");

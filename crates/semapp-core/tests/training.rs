@@ -296,6 +296,122 @@ fn untrained_correction_reproduces_the_prior_exactly() {
     }
 }
 
+/// `stripes` with a speed map: 3.6 m/s on the vertical walkways, 6 m/s on
+/// the horizontal ones (both above the paper's 3 m/s cap), nobody on terrain.
+fn with_speed(name: &str, offset: usize) -> Scene {
+    let mut s = stripes(name, offset);
+    let (w, h) = (s.meta.width, s.meta.height);
+    let mut speed = semapp_core::grid::Grid::zeros(w, h);
+    for r in 0..h {
+        for c in 0..w {
+            if (r + offset) % 12 < 2 {
+                speed.set(c, r, 6.0);
+            } else if (c + offset) % 10 < 3 {
+                speed.set(c, r, 3.6);
+            }
+        }
+    }
+    s.speed = Some(speed);
+    s
+}
+
+/// The MAE objective on speed, correcting `prior`.
+fn speed_config(prior: Option<PriorKind>) -> TrainConfig {
+    let mut cfg = config(ModelKind::Semapp2, "tiny");
+    cfg.model.targets = vec![Target::Speed];
+    cfg.objective = Objective::Mae { prior };
+    cfg
+}
+
+/// An untrained correction of a speed prior predicts the prior's speeds
+/// (m/s) exactly, for both network families and both priors.
+#[test]
+fn untrained_speed_correction_reproduces_the_prior_speed() {
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let train = [with_speed("a", 0), with_speed("b", 3)];
+    let refs: Vec<&Scene> = train.iter().collect();
+    let test = with_speed("t", 1);
+    let windows = sliding_windows(32, 32, 16, 4).unwrap();
+    for prior in [PriorKind::ClassPrior, PriorKind::LogLinear] {
+        let fitted =
+            NetworkPrior::fit(prior, &refs, Target::Speed, &LogLinearConfig::default()).unwrap();
+        let want = fitted.distribution(&test).unwrap();
+        assert!(want.max() > 3.0, "{prior}: the prior never passes 3 m/s");
+        for (kind, preset) in [(ModelKind::Semapp2, "tiny"), (ModelKind::Semapp, "cnn31")] {
+            let mut cfg = speed_config(Some(prior));
+            cfg.model = ModelSpec::new(kind, preset, 5, vec![Target::Speed], 16, 4, 0.0).unwrap();
+            let device = Device::flex();
+            let net = cfg.model.init(&device).unwrap().zero_head();
+            let mut p = Predictor::new(cfg.model.clone(), net, 16, device);
+            p.objective = cfg.objective;
+            p.priors = vec![fitted.clone()];
+            let (grids, _) = p.predict_scene(&test, &windows, 8).unwrap();
+            let diff = max_abs_diff(grids[0].data(), want.data());
+            assert!(diff < 1e-5, "{prior} {kind}: max diff {diff} m/s");
+            // A speed prior is not banded: tiled prediction says so.
+            let tmp = tempfile::tempdir().unwrap();
+            let sem_path = tmp.path().join("sem.npy");
+            semapp_core::dataset::write_npy(&sem_path, &[5, 32, 32], test.semantics.data())
+                .unwrap();
+            let out = tmp.path().join("speed.npy");
+            let err = p
+                .predict_tiled(
+                    &mut semapp_core::dataset::NpyRows::open(&sem_path).unwrap(),
+                    0.4,
+                    &semapp_core::predict::TiledOptions {
+                        stride: 4,
+                        batch: 8,
+                        strip_rows: 20,
+                    },
+                    std::slice::from_ref(&out),
+                    &mut |_, _| {},
+                )
+                .unwrap_err();
+            assert!(err.to_string().contains("whole-map"), "{err}");
+            assert!(!out.exists());
+            // Weights and mixes are chosen by KL, which speed has not.
+            assert!(p
+                .choose_correction_weight(&[&test], 4, 8, &[1.0, 0.0])
+                .is_err());
+        }
+    }
+}
+
+/// MAE training on speed end to end: the prior is a candidate (an epoch is
+/// kept only if its validation error beats the prior's), training moves
+/// the prediction, and predicted speeds are never negative.
+#[test]
+fn mae_run_keeps_its_prior_unless_an_epoch_beats_it() {
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let scenes = vec![with_speed("a", 0), with_speed("b", 3), with_speed("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let mut cfg = speed_config(Some(PriorKind::LogLinear));
+    cfg.recipe.epochs = 2;
+    let state = Trainer::create(cfg, &dir, Device::flex())
+        .unwrap()
+        .run(&scenes, &Silent)
+        .unwrap();
+    let prior_loss = state.prior_val_loss.unwrap();
+    assert!(state.prior_val_kl.is_none());
+    let best = state
+        .history
+        .iter()
+        .map(|r| r.val_loss)
+        .fold(prior_loss, f64::min);
+    assert_eq!(state.best_val, best);
+    assert_eq!(state.best_epoch == 0, best == prior_loss);
+    let test = with_speed("t", 1);
+    let windows = sliding_windows(32, 32, 16, 4).unwrap();
+    let last = Predictor::load(&dir, true, Device::flex()).unwrap();
+    assert_eq!(last.priors[0].target(), Target::Speed);
+    let prior = last.priors[0].distribution(&test).unwrap();
+    let (trained, _) = last.predict_scene(&test, &windows, 8).unwrap();
+    assert!(trained[0].data().iter().all(|&v| v >= 0.0));
+    let moved = max_abs_diff(trained[0].data(), prior.data());
+    assert!(moved > 1e-4, "the trained map equals the prior ({moved})");
+}
+
 /// Poisson training end to end: the prior is fitted from the training maps
 /// and saved, the best epoch is chosen by whole-map validation KL (recorded
 /// per epoch), and the predicted map sums to 1 whatever the batching.
@@ -663,6 +779,13 @@ fn configurations_that_cannot_train_are_refused() {
     bad.push(c);
     let mut c = poisson_config(ModelKind::Semapp2, "tiny", None);
     c.model.targets = vec![Target::Speed];
+    bad.push(c);
+    // The MAE objective models speed only.
+    let mut c = speed_config(Some(PriorKind::ClassPrior));
+    c.model.targets = vec![Target::Occupancy];
+    bad.push(c);
+    let mut c = speed_config(None);
+    c.selection = Selection::ValKl;
     bad.push(c);
     for (i, c) in bad.into_iter().enumerate() {
         let dir = tmp.path().join(format!("r{i}"));

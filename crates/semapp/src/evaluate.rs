@@ -57,8 +57,8 @@ pub struct AblationArgs {
     after_help = "Methods: semapp2[:preset][/objective], mae-semapp2[:preset][/objective],\n\
     semapp[:preset][/objective], uniform, class-prior, log-linear (multi-scale class context, fitted by\n\
     maximum likelihood on the fold's training maps).\n\
-    Objectives: paper (default), poisson, poisson+class-prior, poisson+log-linear (see `semapp train --help`),\n\
-    e.g. semapp2/poisson+log-linear. Options after a network: @tta (predict each window under the 8\n\
+    Objectives: paper (default), poisson, poisson+class-prior, poisson+log-linear, and for --target speed mae,\n\
+    mae+class-prior, mae+log-linear (see `semapp train --help`), e.g. semapp2/poisson+log-linear. Options after a network: @tta (predict each window under the 8\n\
     symmetries of the square, averaged), @taper (weight overlapping windows towards their centres), @ensN\n\
     (N networks from consecutive seeds, their distributions averaged), @seedK (seeds start at seed + K),\n\
     @init=RUN (every fold's training starts from that run's weights), @shrink (each network's correction to its\n\

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use semapp_core::crops::{random_windows, sliding_windows, Symmetry};
+use semapp_core::crops::{random_windows, Symmetry};
 use semapp_core::dataset::{write_npy, NpyRows, Scene, SceneMeta, SemanticRows};
 use semapp_core::grid::Grid;
 use semapp_core::import::{import_map, ImportOptions, MapSource};
@@ -209,10 +209,12 @@ pub fn predict(args: PredictArgs) -> Result<()> {
         );
     }
     let size = predictor.crop_size;
-    let (w, h) = (scene.meta.width.max(size), scene.meta.height.max(size));
     let windows = match args.random_crops {
-        Some(n) => random_windows(w, h, size, n, 0),
-        None => sliding_windows(w, h, size, args.stride.unwrap_or((size / 4).max(1)))?,
+        Some(n) => {
+            let (w, h) = (scene.meta.width.max(size), scene.meta.height.max(size));
+            random_windows(w, h, size, n, 0)
+        }
+        None => predictor.scene_windows(&scene, args.stride.unwrap_or((size / 4).max(1)))?,
     };
     let bar = crate::progress_bar(1, "predicting");
     let start = Instant::now();

@@ -68,9 +68,12 @@ pub struct TrainArgs {
     /// (a log-intensity head and a loss whose optimum is the KL optimum; targets scaled to mean 1
     /// per map), or "poisson+class-prior" / "poisson+log-linear" (the network corrects that
     /// baseline's log-intensity, fitted on the training maps; untrained, it is the baseline).
+    /// For speed: "mae" (a linear head and the mean absolute error over the cells someone
+    /// passed, as speed is scored; no 3 m/s cap) or "mae+class-prior" / "mae+log-linear" (a
+    /// correction to that baseline's speed).
     #[arg(long, default_value = "paper")]
     pub objective: Objective,
-    /// With --objective poisson+log-linear: the log-linear prior also knows where the cheapest
+    /// With --objective poisson+log-linear (or mae+log-linear): the log-linear prior also knows where the cheapest
     /// routes between the map's border and its entrances run (route-flow features; whole-map
     /// prediction only, not --tiled).
     #[arg(long)]
@@ -133,7 +136,7 @@ pub struct TrainingFlags {
     #[arg(long, value_enum, default_value_t = ScaleArg::Max)]
     pub target_scale: ScaleArg,
     /// Best epoch and early stopping by. In `eval crossval` it applies to the
-    /// Poisson-objective networks; the paper's keep "loss".
+    /// Poisson-objective networks; the paper's and the MAE objective (speed) keep "loss".
     #[arg(long, value_enum, default_value_t = SelectBy::Loss)]
     pub select_by: SelectBy,
     /// Seed of the split, crops, initialisation, shuffling and masks.
@@ -462,7 +465,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     if args.routes && args.objective.prior() != Some(PriorKind::LogLinear) {
         bail!(
             "--routes adds route features to the log-linear prior: use it with \
-             --objective poisson+log-linear"
+             --objective poisson+log-linear (mae+log-linear for speed)"
         );
     }
     let targets = args.target.clone();
@@ -536,7 +539,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
     )?;
     let recipe = args.flags.recipe(kind);
     let objective = args.objective;
-    let poisson = objective != Objective::Paper;
+    let poisson = matches!(objective, Objective::Poisson { .. });
     let target_scale = if poisson {
         TargetScale::Mean
     } else {

@@ -26,6 +26,20 @@ fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
 
+/// A training run small enough for a test: one epoch of two 32-cell windows per map.
+const SMALL_TRAINING: [&str; 10] = [
+    "--epochs",
+    "1",
+    "--crops-per-scene",
+    "2",
+    "--crop-size",
+    "32",
+    "--patch",
+    "8",
+    "--val-crops",
+    "1",
+];
+
 /// The example map imported twice, as scenes "left" and "right" of `ds`.
 fn import_left_and_right(ds: &Path) {
     let ex = example_dir();
@@ -225,18 +239,7 @@ fn train_predict_and_crossval_on_the_example_map() {
     let tmp = tempfile::tempdir().unwrap();
     let ds = tmp.path().join("ds");
     import_left_and_right(&ds);
-    let small = [
-        "--epochs",
-        "1",
-        "--crops-per-scene",
-        "2",
-        "--crop-size",
-        "32",
-        "--patch",
-        "8",
-        "--val-crops",
-        "1",
-    ];
+    let small = SMALL_TRAINING;
     let run = tmp.path().join("run");
     let mut args = vec![
         "train",
@@ -673,6 +676,83 @@ fn sim_writes_importable_scenes_and_rejects_bad_settings() {
 
 /// Out-of-range settings are refused by the argument parser, naming the
 /// flag, before any data is read or any run directory is made.
+/// A speed network: the MAE objective correcting the class prior's speed
+/// trains on one map, validates on the other and predicts speeds (m/s,
+/// never negative); whole-map only, and only for speed.
+#[test]
+fn speed_network_corrects_the_class_prior_speed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = tmp.path().join("ds");
+    import_left_and_right(&ds);
+    let train = |objective: &str, target: &str, out: &Path| {
+        semapp(
+            &[
+                "train",
+                "--data",
+                s(&ds),
+                "--target",
+                target,
+                "--objective",
+                objective,
+                "--train-scenes",
+                "left",
+                "--val-scenes",
+                "right",
+                "--out",
+                s(out),
+            ]
+            .into_iter()
+            .chain(SMALL_TRAINING)
+            .collect::<Vec<_>>(),
+        )
+    };
+    let run = tmp.path().join("run-speed");
+    let o = train("mae+class-prior", "speed", &run);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(run.join("prior.json").is_file());
+    let predict = |extra: &[&str], out: &Path| {
+        let mut args = vec![
+            "predict",
+            "--run",
+            s(&run),
+            "--data",
+            s(&ds),
+            "--scene",
+            "left",
+            "--out",
+            s(out),
+        ];
+        args.extend(extra);
+        semapp(&args)
+    };
+    let pred = tmp.path().join("pred-speed");
+    let o = predict(&[], &pred);
+    assert!(o.status.success(), "{}", text(&o));
+    let (_, v) = semapp_core::dataset::read_npy(&pred.join("left_speed.npy")).unwrap();
+    assert!(v.iter().all(|&x| x >= 0.0) && v.iter().any(|&x| x > 0.0));
+    let tiled = tmp.path().join("pred-speed-tiled");
+    let o = predict(&["--tiled"], &tiled);
+    assert!(
+        !o.status.success() && text(&o).contains("whole-map"),
+        "{}",
+        text(&o)
+    );
+    assert!(!tiled.exists(), "a refused prediction left its directory");
+    let wrong = tmp.path().join("run-wrong");
+    for (objective, target, says) in [
+        ("mae", "occupancy", "models speed, not occupancy"),
+        ("poisson+class-prior", "speed", "not speed"),
+    ] {
+        let o = train(objective, target, &wrong);
+        assert!(
+            !o.status.success() && text(&o).contains(says),
+            "{objective} on {target}: {}",
+            text(&o)
+        );
+        assert!(!wrong.exists(), "{objective} on {target} left a run");
+    }
+}
+
 #[test]
 fn bad_training_settings_are_refused_before_any_work() {
     let tmp = tempfile::tempdir().unwrap();

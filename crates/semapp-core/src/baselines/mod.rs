@@ -286,7 +286,24 @@ impl NetworkPrior {
             .collect()
     }
 
-    /// The baseline's own prediction (sums to 1).
+    /// Which baseline this is.
+    pub fn kind(&self) -> PriorKind {
+        match self {
+            NetworkPrior::ClassPrior(_) => PriorKind::ClassPrior,
+            NetworkPrior::LogLinear(_) => PriorKind::LogLinear,
+        }
+    }
+
+    /// The target the prior was fitted on.
+    pub fn target(&self) -> Target {
+        match self {
+            NetworkPrior::ClassPrior(p) => p.target,
+            NetworkPrior::LogLinear(p) => p.target,
+        }
+    }
+
+    /// The baseline's own prediction: a distribution summing to 1, or
+    /// speeds in m/s.
     pub fn distribution(&self, scene: &Scene) -> Result<Grid, BaselineError> {
         match self {
             NetworkPrior::ClassPrior(p) => p.predict(scene),

@@ -151,7 +151,7 @@ impl Method {
                 if (shrink || prior_mix || cross_fit) && objective.prior().is_none() {
                     return Err(ParseMethodError(format!(
                         "@shrink, @mix and @xfit in \"{spec}\" concern a correction to a prior: use the \
-                         objective poisson+class-prior or poisson+log-linear"
+                         objective poisson+class-prior or poisson+log-linear (mae+... for speed)"
                     )));
                 }
                 let preset = if preset.is_empty() {
@@ -308,6 +308,13 @@ fn network_label(kind: ModelKind, preset: &str, mask_ratio: f64, objective: Obje
         Objective::Poisson {
             prior: Some(PriorKind::LogLinear),
         } => format!("{base}-poisson-ll"),
+        Objective::Mae { prior: None } => format!("{base}-mae"),
+        Objective::Mae {
+            prior: Some(PriorKind::ClassPrior),
+        } => format!("{base}-mae-cp"),
+        Objective::Mae {
+            prior: Some(PriorKind::LogLinear),
+        } => format!("{base}-mae-ll"),
     }
 }
 

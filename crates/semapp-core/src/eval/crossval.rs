@@ -199,6 +199,31 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
     if cfg.folds.is_empty() || cfg.methods.is_empty() {
         return Err(CrossvalError::Setup("no fold or no method to run".into()));
     }
+    for m in &cfg.methods {
+        let Method::Network {
+            objective,
+            shrink,
+            prior_mix,
+            ..
+        } = m
+        else {
+            continue;
+        };
+        if !objective.fits(cfg.target) {
+            return Err(CrossvalError::Setup(format!(
+                "{}: its objective does not model {} (Poisson objectives model distributions, \
+                 MAE objectives speed)",
+                m.label(),
+                cfg.target
+            )));
+        }
+        if (*shrink || *prior_mix) && !cfg.target.is_distribution() {
+            return Err(CrossvalError::Setup(format!(
+                "{}: @shrink and @mix choose by KL on the validation maps, which speed has not",
+                m.label()
+            )));
+        }
+    }
     std::fs::create_dir_all(out).map_err(io(out))?;
     let cfg_path = out.join("crossval.json");
     if cfg_path.exists() {
@@ -481,7 +506,7 @@ fn network_config(
         dataset: cfg.dataset.clone(),
         objective,
         selection: match objective {
-            Objective::Paper => Selection::ValLoss,
+            Objective::Paper | Objective::Mae { .. } => Selection::ValLoss,
             Objective::Poisson { .. } => cfg.selection,
         },
         val_stride: cfg.stride,
@@ -490,7 +515,7 @@ fn network_config(
         cross_fit_prior: None,
     };
     match objective {
-        Objective::Paper => tc,
+        Objective::Paper | Objective::Mae { .. } => tc,
         Objective::Poisson { .. } => TrainConfig {
             target_scale: TargetScale::Mean,
             // Windows nobody crossed teach "nobody walks here".

@@ -69,11 +69,22 @@ struct RunCrops {
     size: usize,
 }
 
-/// The prior's log-intensity of `scene` for each target (`[targets, H, W]`).
+/// What the network's correction is added to, for each target of `scene`
+/// (`[targets, H, W]`): the prior's log-intensity for a distribution, its
+/// speed over [`SPEED_SCALE_MPS`] for speed.
 pub(crate) fn prior_offsets(priors: &[NetworkPrior], scene: &Scene) -> Result<Layers> {
     let grids = priors
         .iter()
-        .map(|p| p.log_intensity(scene))
+        .map(|p| {
+            if p.target().is_distribution() {
+                p.log_intensity(scene)
+            } else {
+                p.distribution(scene).map(|mut g| {
+                    g.data_mut().iter_mut().for_each(|v| *v /= SPEED_SCALE_MPS);
+                    g
+                })
+            }
+        })
         .collect::<std::result::Result<Vec<_>, _>>()?;
     Layers::stack(&grids).ok_or_else(|| PredictError::Setup("a prior for no target".into()))
 }
@@ -276,7 +287,14 @@ impl MapPredictor<'_> {
             .map(|(i, &t)| {
                 let mut g = raw.channel_grid(i);
                 if t == Target::Speed {
-                    g.data_mut().iter_mut().for_each(|v| *v *= SPEED_SCALE_MPS);
+                    // The prior's speed plus the weighted correction (or
+                    // mixed with the prior, which for one value per cell is
+                    // the same as a smaller weight), never below 0.
+                    let w = weight * (1.0 - mix);
+                    for (k, v) in g.data_mut().iter_mut().enumerate() {
+                        let o = offset.map_or(0.0, |o| o.channel(i)[k] as f64);
+                        *v = ((w * *v as f64 + o).max(0.0) * SPEED_SCALE_MPS as f64) as f32;
+                    }
                     return g;
                 }
                 if let Objective::Poisson { .. } = self.objective {
@@ -354,6 +372,17 @@ pub struct PriorMixChoice {
     pub tried: Vec<(f64, f64)>,
 }
 
+/// Refuses a prior's share outside 0..1 (NaN included).
+fn check_prior_mix(mix: f64) -> Result<()> {
+    if (0.0..=1.0).contains(&mix) {
+        Ok(())
+    } else {
+        Err(PredictError::Setup(format!(
+            "prior mix {mix}: give a share between 0 (the network alone) and 1 (its prior)"
+        )))
+    }
+}
+
 /// The candidate with the lowest KL in `tried` (the first of equals).
 fn lowest_kl(tried: &[(f64, f64)]) -> Option<f64> {
     tried
@@ -403,7 +432,7 @@ impl Predictor {
         }
         if self.priors.is_empty() && weight != 1.0 {
             return Err(PredictError::Setup(
-                "a correction weight needs a run that corrects a prior (objective poisson+class-prior or poisson+log-linear)"
+                "a correction weight needs a run that corrects a prior (objective poisson+class-prior, poisson+log-linear, mae+class-prior or mae+log-linear)"
                     .into(),
             ));
         }
@@ -416,16 +445,13 @@ impl Predictor {
     /// sure nobody walks and people do, the prior keeps some mass there;
     /// KL(P‖Q) is convex, so the mixture's is at most `(1 - mix)` the
     /// network's plus `mix` the prior's. 0 is the network alone, 1 its
-    /// prior; speed is unchanged. Only for a run that corrects a prior.
+    /// prior; a speed is mixed with the prior's speed the same way. Only
+    /// for a run that corrects a prior.
     pub fn with_prior_mix(mut self, mix: f64) -> Result<Self> {
-        if !(0.0..=1.0).contains(&mix) {
-            return Err(PredictError::Setup(format!(
-                "prior mix {mix}: give a share between 0 (the network alone) and 1 (its prior)"
-            )));
-        }
+        check_prior_mix(mix)?;
         if self.priors.is_empty() && mix != 0.0 {
             return Err(PredictError::Setup(
-                "a prior mix needs a run that corrects a prior (objective poisson+class-prior or poisson+log-linear)"
+                "a prior mix needs a run that corrects a prior (objective poisson+class-prior, poisson+log-linear, mae+class-prior or mae+log-linear)"
                     .into(),
             ));
         }
@@ -463,10 +489,8 @@ impl Predictor {
         batch: usize,
         mixes: &[f64],
     ) -> Result<PriorMixChoice> {
-        if let Some(bad) = mixes.iter().find(|m| !(0.0..=1.0).contains(*m)) {
-            return Err(PredictError::Setup(format!(
-                "prior mix {bad}: give shares between 0 and 1"
-            )));
+        for &m in mixes {
+            check_prior_mix(m)?;
         }
         let candidates: Vec<(f64, f64)> =
             mixes.iter().map(|&m| (self.correction_weight, m)).collect();
@@ -526,7 +550,12 @@ impl Predictor {
             }
             n += truth.len();
         }
-        Ok(totals.into_iter().map(|t| t / n.max(1) as f64).collect())
+        if n == 0 {
+            return Err(PredictError::Setup(format!(
+                "choosing {what} scores KL(P‖Q) of distributions; this run predicts speed only"
+            )));
+        }
+        Ok(totals.into_iter().map(|t| t / n as f64).collect())
     }
 
     /// Chooses the correction weight of the run in `run_dir` (loaded as
@@ -660,6 +689,13 @@ impl Predictor {
         let map = self.map_predictor();
         let (raw, coverage) = map.assemble(semantics, windows, batch)?;
         Ok((map.finish(&raw, None), coverage))
+    }
+
+    /// Sliding windows of the run's crop size over `scene` at `stride`, the
+    /// windows [`Predictor::predict_scene`] expects (a map smaller than a
+    /// window is zero-padded to one).
+    pub fn scene_windows(&self, scene: &Scene, stride: usize) -> Result<Vec<CropWindow>> {
+        scene_windows(scene, self.crop_size, stride)
     }
 
     /// Whole-map prediction of a scene, with the run's prior when it has one

@@ -192,6 +192,13 @@ impl Predictor {
                 outputs.len()
             )));
         }
+        if let Some(p) = self.priors.iter().find(|p| !p.target().is_distribution()) {
+            return Err(PredictError::Setup(format!(
+                "this run corrects a {} prior of speed, which is predicted whole-map only: \
+                 predict the scene without tiles",
+                p.kind()
+            )));
+        }
         let size = self.crop_size;
         let (pw, ph) = (width.max(size), height.max(size));
         let windows = sliding_windows(pw, ph, size, options.stride)?;
