@@ -205,8 +205,8 @@ fn speed_is_scored_in_metres_per_second_where_people_passed() {
     };
     assert!(mean("class-prior", "speed_mae_mps") < 1e-6);
     assert!(mean("class-prior", "speed_bias_mps").abs() < 1e-6);
-    // Mean speed over the training maps' observed cells lies between 0.7
-    // and 1.4, so the constant is wrong on every cell.
+    // The median over the training maps' observed cells is one of the two
+    // speeds, so the constant is wrong on the cells of the other.
     assert!(mean("uniform", "speed_mae_mps") > 0.1);
     assert!(report.per_map.iter().all(|r| r.metrics.get("kl").is_none()));
     assert_eq!(report.pairwise[0].metric, "speed_mae_mps");

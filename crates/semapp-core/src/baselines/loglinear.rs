@@ -28,9 +28,15 @@
 //! pass it, along the density of an occupancy class prior fitted on the
 //! same training maps.
 //!
-//! For speed (not a distribution) the same features feed a ridge
-//! regression of the speed on the cells where someone passed, with an
-//! unpenalised intercept, each map weighing alike.
+//! For speed (not a distribution) the same features feed a linear model of
+//! the speed on the cells where someone passed, fitted by least absolute
+//! deviations, `Σ_maps mean_i |y_i - θ · x_i - b| / maps + λ/2 ‖θ‖²` (an
+//! unpenalised intercept `b`, each map weighing alike): speed is scored by
+//! its mean absolute error, whose best constant is the median, and a few
+//! fast cyclists pull a least-squares fit towards their speed everywhere.
+//! It is solved by iteratively reweighted least squares from the ridge
+//! solution (each step minimises a quadratic that majorises the
+//! objective, so the objective never rises).
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -71,7 +77,8 @@ impl Default for LogLinearConfig {
     }
 }
 
-/// A fitted log-linear model (distributions) or ridge regression (speed).
+/// A fitted log-linear model (distributions) or least-absolute-deviations
+/// regression (speed).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LogLinear {
     pub target: Target,
@@ -92,7 +99,8 @@ pub struct LogLinear {
     /// The occupancy class prior whose density the routes follow (with `config.routes`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub route_prior: Option<ClassPrior>,
-    /// Newton iterations used, and the final objective.
+    /// Newton (distributions) or reweighting (speed) iterations used, and
+    /// the final objective.
     pub iterations: usize,
     pub objective: f64,
 }
@@ -306,7 +314,7 @@ impl LogLinear {
         let (weights, intercept, iterations, objective) = if target.is_distribution() {
             fit_multinomial(&maps, nf, config)
         } else {
-            fit_ridge(&maps, nf, config.l2)?
+            fit_lad(&maps, nf, config)?
         };
         Ok(Self {
             target,
@@ -559,25 +567,102 @@ fn fit_multinomial(
     (theta, 0.0, iterations, current)
 }
 
-/// Ridge regression of speed with an unpenalised intercept, each map's
-/// passed cells weighing `1 / maps` in all.
-fn fit_ridge(
+/// Residuals below this (m/s) weigh as this in the reweighting: an exact
+/// fit of a cell must not get an infinite weight.
+const LAD_MIN_RESIDUAL: f64 = 1e-4;
+
+/// Least-absolute-deviations regression of speed (see the module's
+/// documentation): the ridge solution, then reweighted least squares, each
+/// passed cell weighing `1 / max(|r|, LAD_MIN_RESIDUAL)` of its last
+/// residual `r`, until the objective stops falling (relative change below
+/// 1e-7) or after `config.max_iter` steps.
+fn fit_lad(
+    maps: &[MapData],
+    nf: usize,
+    config: &LogLinearConfig,
+) -> Result<(Vec<f64>, f64, usize, f64), BaselineError> {
+    let lambda = config.l2;
+    let residuals = |sol: &[f64]| -> Vec<Vec<f64>> {
+        maps.iter()
+            .map(|m| {
+                m.x.chunks(nf)
+                    .zip(&m.y)
+                    .map(|(row, &y)| {
+                        y - sol[nf] - row.iter().zip(sol).map(|(x, t)| x * t).sum::<f64>()
+                    })
+                    .collect()
+            })
+            .collect()
+    };
+    let objective = |sol: &[f64], r: &[Vec<f64>]| -> f64 {
+        let (mut total, mut used) = (0.0, 0usize);
+        for (m, r) in maps.iter().zip(r) {
+            let (sum, n) = r
+                .iter()
+                .zip(&m.keep)
+                .filter(|(_, &k)| k)
+                .fold((0.0, 0usize), |(s, n), (r, _)| (s + r.abs(), n + 1));
+            if n > 0 {
+                total += sum / n as f64;
+                used += 1;
+            }
+        }
+        total / used.max(1) as f64 + 0.5 * lambda * sol[..nf].iter().map(|t| t * t).sum::<f64>()
+    };
+    let mut sol = weighted_ridge(maps, nf, lambda, None)?;
+    let mut r = residuals(&sol);
+    let mut current = objective(&sol, &r);
+    let mut iterations = 0;
+    while iterations < config.max_iter {
+        let weights: Vec<Vec<f64>> = r
+            .iter()
+            .map(|r| {
+                r.iter()
+                    .map(|r| 1.0 / r.abs().max(LAD_MIN_RESIDUAL))
+                    .collect()
+            })
+            .collect();
+        let next = weighted_ridge(maps, nf, lambda, Some(&weights))?;
+        let next_r = residuals(&next);
+        let value = objective(&next, &next_r);
+        iterations += 1;
+        if value > current {
+            break;
+        }
+        let gain = (current - value) / current.max(1e-12);
+        (sol, r, current) = (next, next_r, value);
+        if gain < 1e-7 {
+            break;
+        }
+    }
+    Ok((sol[..nf].to_vec(), sol[nf], iterations, current))
+}
+
+/// Minimises `Σ_maps mean_i v_i (y_i - θ · x_i - b)² / (2 maps) + λ/2 ‖θ‖²`
+/// over the passed cells, with cell weights `v` (1 without), each map's
+/// cells weighing alike in all; returns `θ` then `b`.
+fn weighted_ridge(
     maps: &[MapData],
     nf: usize,
     lambda: f64,
-) -> Result<(Vec<f64>, f64, usize, f64), BaselineError> {
+    weights: Option<&[Vec<f64>]>,
+) -> Result<Vec<f64>, BaselineError> {
     let k = nf + 1; // the last column is the intercept
     let mut a = vec![0f64; k * k];
     let mut b = vec![0f64; k];
     let mut used = 0usize;
-    for m in maps {
+    for (mi, m) in maps.iter().enumerate() {
         let n = m.keep.iter().filter(|&&v| v).count();
         if n == 0 {
             continue;
         }
         used += 1;
-        let w = 1.0 / n as f64;
-        for ((row, &y), _) in m.x.chunks(nf).zip(&m.y).zip(&m.keep).filter(|(_, &k)| k) {
+        let map_weight = 1.0 / n as f64;
+        for (ci, (row, &y)) in m.x.chunks(nf).zip(&m.y).enumerate() {
+            if !m.keep[ci] {
+                continue;
+            }
+            let w = map_weight * weights.map_or(1.0, |v| v[mi][ci]);
             for i in 0..k {
                 let xi = if i < nf { row[i] } else { 1.0 };
                 b[i] += w * xi * y;
@@ -602,8 +687,7 @@ fn fit_ridge(
             a[j * k + i] = a[i * k + j];
         }
     }
-    let sol = cholesky_solve(&a, &b, k).ok_or(BaselineError::NoTrainingTruth(Target::Speed))?;
-    Ok((sol[..nf].to_vec(), sol[nf], 1, 0.0))
+    cholesky_solve(&a, &b, k).ok_or(BaselineError::NoTrainingTruth(Target::Speed))
 }
 
 /// Solves `A x = b` for a symmetric positive definite `A` (`n x n`,
@@ -793,8 +877,51 @@ mod tests {
         assert!(with.abs() < 1e-6, "the route feature recovers it: {with}");
     }
 
+    /// Least absolute deviations ignore a few wild cells: speeds following
+    /// a linear law on most cells and 12 m/s on a tenth of them are fitted
+    /// on the law (a least-squares fit would be pulled up everywhere), and
+    /// the objective it reports is its mean absolute error.
     #[test]
-    fn speed_ridge_recovers_a_linear_law() {
+    fn speed_fit_is_robust_to_a_few_fast_cells() {
+        let (w, h) = (20, 3);
+        let law = |c: usize, f: f32| if c == 0 { 0.0 } else { 0.5 + f };
+        let (sem, mut gt) = ramp(w, h, law);
+        let mut fast = 0;
+        for r in 0..h {
+            for c in 1..w {
+                if (r * w + c) % 10 == 3 {
+                    gt.set(c, r, 12.0);
+                    fast += 1;
+                }
+            }
+        }
+        let s = scene("a", sem, gt.clone(), Target::Speed);
+        let ll = LogLinear::fit(&[&s], Target::Speed, &unpenalised(1e-9)).unwrap();
+        let p = ll.predict(&s).unwrap();
+        let (_, truth) = ramp(w, h, law);
+        let mut mae = 0.0;
+        for r in 0..h {
+            for c in 1..w {
+                assert!(
+                    (p.get(c, r) - truth.get(c, r)).abs() < 1e-2,
+                    "({c}, {r}): {} vs {}",
+                    p.get(c, r),
+                    truth.get(c, r)
+                );
+                mae += (p.get(c, r) - gt.get(c, r)).abs() as f64;
+            }
+        }
+        mae /= (h * (w - 1)) as f64;
+        assert!(fast > 3 && ll.iterations > 1);
+        assert!(
+            (ll.objective - mae).abs() < 1e-3,
+            "{} vs {mae}",
+            ll.objective
+        );
+    }
+
+    #[test]
+    fn speed_fit_recovers_a_linear_law() {
         let (w, h) = (20, 3);
         // Nobody passed the first column: it must not pull the fit.
         let (sem, gt) = ramp(w, h, |c, f| if c == 0 { 0.0 } else { 0.5 + f });

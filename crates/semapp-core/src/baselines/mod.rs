@@ -48,9 +48,12 @@ pub enum BaselineError {
 /// map by its class fractions and normalised to sum 1. It shows how much
 /// of a prior the classes alone explain, before any context.
 ///
-/// For speed, which is not a distribution, it is each class's mean speed
-/// (m/s) over the training cells where someone passed (a class nobody
-/// crossed gets the mean over all classes), mixed by the class fractions.
+/// For speed, which is not a distribution, it is each class's median speed
+/// (m/s) over the training cells where someone passed, each cell weighing
+/// its fraction of the class (a class nobody crossed gets the median over
+/// all passed cells), mixed by the class fractions: speed is scored by its
+/// mean absolute error, whose best constant is the median, and the mean is
+/// pulled up by the few cyclists of a class.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ClassPrior {
     pub target: Target,
@@ -68,6 +71,9 @@ impl ClassPrior {
         let nc = set.len();
         let (mut mass, mut area) = (vec![0f64; nc], vec![0f64; nc]);
         let speed = !target.is_distribution();
+        // Speed: (speed, class fraction) of every passed cell, per class.
+        let mut passed: Vec<Vec<(f64, f64)>> = vec![Vec::new(); if speed { nc } else { 0 }];
+        let mut all_passed: Vec<(f64, f64)> = Vec::new();
         for s in train {
             let Some(gt) = s.target(target) else { continue };
             if s.meta.class_set.channels != set.channels {
@@ -84,6 +90,14 @@ impl ClassPrior {
             if mean <= 0.0 {
                 continue;
             }
+            if speed {
+                all_passed.extend(
+                    gt.data()
+                        .iter()
+                        .filter(|&&g| g > 0.0)
+                        .map(|&g| (g as f64, 1.0)),
+                );
+            }
             for (c, ch) in set.channels.iter().enumerate() {
                 if ch.kind != ChannelKind::Exclusive {
                     continue;
@@ -93,6 +107,9 @@ impl ClassPrior {
                     if speed && g <= 0.0 {
                         continue;
                     }
+                    if speed && f > 0.0 {
+                        passed[c].push((g as f64, f as f64));
+                    }
                     mass[c] += f as f64 * g as f64 / mean;
                     area[c] += f as f64;
                 }
@@ -101,19 +118,14 @@ impl ClassPrior {
         let fallback = if !speed {
             0.0
         } else {
-            let (m, a) = (mass.iter().sum::<f64>(), area.iter().sum::<f64>());
-            if a > 0.0 {
-                m / a
-            } else {
-                return Err(BaselineError::NoTrainingTruth(target));
-            }
+            weighted_median(&mut all_passed).ok_or(BaselineError::NoTrainingTruth(target))?
         };
-        let density = mass
-            .iter()
-            .zip(&area)
-            .zip(&set.channels)
-            .map(|((m, a), ch)| match (ch.kind, *a > 0.0) {
-                (ChannelKind::Exclusive, true) => m / a,
+        let density = (0..nc)
+            .map(|c| match (set.channels[c].kind, area[c] > 0.0) {
+                (ChannelKind::Exclusive, true) if speed => {
+                    weighted_median(&mut passed[c]).unwrap_or(fallback)
+                }
+                (ChannelKind::Exclusive, true) => mass[c] / area[c],
                 (ChannelKind::Exclusive, false) => fallback,
                 _ => 0.0,
             })
@@ -149,23 +161,40 @@ impl ClassPrior {
     }
 }
 
-/// The uniform baseline for speed: the training maps' mean speed over the
-/// cells where someone passed, everywhere.
-pub fn mean_speed_prior(train: &[&Scene], test: &Scene) -> Result<Grid, BaselineError> {
-    let (mut sum, mut n) = (0f64, 0usize);
-    for s in train {
-        if let Some(gt) = s.target(Target::Speed) {
-            for &v in gt.data().iter().filter(|v| **v > 0.0) {
-                sum += v as f64;
-                n += 1;
-            }
-        }
+/// The smallest value whose weights, with those of the values below it,
+/// reach half of the total weight (the lower weighted median; `None` for
+/// no weight). Sorts `values` (value, weight) in place.
+pub(crate) fn weighted_median(values: &mut [(f64, f64)]) -> Option<f64> {
+    values.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let total: f64 = values.iter().map(|v| v.1).sum();
+    if total <= 0.0 {
+        return None;
     }
-    if n == 0 {
-        return Err(BaselineError::NoTrainingTruth(Target::Speed));
-    }
+    let mut below = 0.0;
+    values.iter().find_map(|&(v, w)| {
+        below += w;
+        (below >= 0.5 * total).then_some(v)
+    })
+}
+
+/// The uniform baseline for speed: the training maps' median speed over
+/// the cells where someone passed, everywhere (the constant with the least
+/// absolute error on them).
+pub fn median_speed_prior(train: &[&Scene], test: &Scene) -> Result<Grid, BaselineError> {
+    let mut passed: Vec<(f64, f64)> = train
+        .iter()
+        .filter_map(|s| s.target(Target::Speed))
+        .flat_map(|gt| {
+            gt.data()
+                .iter()
+                .filter(|v| **v > 0.0)
+                .map(|&v| (v as f64, 1.0))
+        })
+        .collect();
+    let median =
+        weighted_median(&mut passed).ok_or(BaselineError::NoTrainingTruth(Target::Speed))?;
     let mut g = Grid::zeros(test.meta.width, test.meta.height);
-    g.data_mut().fill((sum / n as f64) as f32);
+    g.data_mut().fill(median as f32);
     Ok(g)
 }
 
@@ -396,6 +425,53 @@ mod tests {
         {
             assert!((p - t).abs() < 1e-6);
         }
+    }
+
+    #[test]
+    fn weighted_median_by_hand() {
+        assert_eq!(
+            weighted_median(&mut [(3.0, 1.0), (1.0, 1.0), (2.0, 1.0)]),
+            Some(2.0)
+        );
+        // The lower median of an even count; a heavy value wins.
+        assert_eq!(weighted_median(&mut [(4.0, 1.0), (1.0, 1.0)]), Some(1.0));
+        assert_eq!(
+            weighted_median(&mut [(9.0, 3.0), (1.0, 1.0), (2.0, 1.0)]),
+            Some(9.0)
+        );
+        assert_eq!(weighted_median(&mut []), None);
+        assert_eq!(weighted_median(&mut [(1.0, 0.0)]), None);
+    }
+
+    /// Speed: each class's median over the cells someone passed, so a few
+    /// fast cells of a class do not move it (their mean would), and the
+    /// uniform baseline is the median of every passed cell.
+    #[test]
+    fn speed_class_prior_is_each_class_median() {
+        let (w, h) = (10, 1);
+        let mut sem = Layers::zeros(5, w, h);
+        let mut speed = Grid::zeros(w, h);
+        // Pavement (channel 0): 1.0 on four cells, 10.0 on one. Terrain
+        // (channel 3): 0.5 on three cells, nobody on two.
+        for (c, v) in [1.0, 1.0, 10.0, 1.0, 1.0].into_iter().enumerate() {
+            sem.channel_mut(0)[c] = 1.0;
+            speed.set(c, 0, v);
+        }
+        for c in 5..10 {
+            sem.channel_mut(3)[c] = 1.0;
+            speed.set(c, 0, if c < 8 { 0.5 } else { 0.0 });
+        }
+        let mut s = ynet5_scene("a", 0.4, sem);
+        s.speed = Some(speed);
+        let prior = ClassPrior::fit(&[&s], Target::Speed).unwrap();
+        assert_eq!(prior.density[0], 1.0);
+        assert_eq!(prior.density[3], 0.5);
+        // Road: never seen, gets the median of all eight passed cells.
+        assert_eq!(prior.density[1], 1.0);
+        let p = prior.predict(&s).unwrap();
+        assert_eq!(p.get(2, 0), 1.0);
+        let u = median_speed_prior(&[&s], &s).unwrap();
+        assert!(u.data().iter().all(|&v| v == 1.0));
     }
 
     #[test]

@@ -67,7 +67,7 @@ pub enum Method {
     Uniform,
     /// Per-class mean density from the training maps.
     ClassPrior,
-    /// The log-linear model of multi-scale class context (ridge regression for speed).
+    /// The log-linear model of multi-scale class context (least-absolute-deviations regression for speed).
     LogLinear,
 }
 

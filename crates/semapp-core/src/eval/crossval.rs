@@ -31,7 +31,7 @@ pub use super::config::{
 };
 use super::report::{CrossvalReport, MapResult, MetricRow};
 use crate::baselines::{
-    mean_speed_prior, uniform_walkable_prior, BaselineError, ClassPrior, LogLinear,
+    median_speed_prior, uniform_walkable_prior, BaselineError, ClassPrior, LogLinear,
 };
 use crate::crops::{scene_seed, CropSampler};
 use crate::dataset::{read_npy, write_npy, Scene, Target};
@@ -335,7 +335,7 @@ fn run_fold_at(
         let prediction = match method {
             Method::Uniform if cfg.target == Target::Speed => {
                 let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
-                mean_speed_prior(&refs, test)?
+                median_speed_prior(&refs, test)?
             }
             Method::Uniform => uniform_walkable_prior(test)?,
             Method::ClassPrior => {

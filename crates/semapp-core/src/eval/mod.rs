@@ -8,5 +8,5 @@ pub mod report;
 pub mod stats;
 
 pub use crate::baselines::{
-    mean_speed_prior, uniform_walkable_prior, BaselineError, ClassPrior, LogLinear,
+    median_speed_prior, uniform_walkable_prior, BaselineError, ClassPrior, LogLinear,
 };
