@@ -80,7 +80,8 @@ def stats(report, method):
     prior = kl_by_map(report, "class-prior")
     maps = sorted(set(kl) & set(prior))
     gains = [prior[m] - kl[m] for m in maps]
-    wins = sum(g > 0 for g in gains)
+    # Equal to the rounding of f32 predictions is a tie (as in the reports).
+    wins = sum(g > 1e-6 * max(prior[m], kl[m]) for g, m in zip(gains, maps))
     mean = lambda xs: sum(xs) / len(xs)
     p = None if method == "class-prior" else wilcoxon(report, method, "class-prior")
     return mean([kl[m] for m in maps]), mean(gains), wins, len(maps), p

@@ -266,7 +266,23 @@ fn speed_networks_never_see_the_test_map_speed() {
         };
         assert!((mae(&r1) - mae(&r2)).abs() > 1e-3, "{label}");
     }
-    assert!(one.join("folds/a/semapp2-tiny-mae-ll/prior.json").is_file());
+    let run = one.join("folds/a/semapp2-tiny-mae-ll");
+    assert!(run.join("prior.json").is_file());
+    // The report's best epoch is the run's (0 when the prior was kept).
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("state.json")).unwrap()).unwrap();
+    let result = r1
+        .per_map
+        .iter()
+        .find(|r| r.method == "semapp2-tiny-mae-ll")
+        .unwrap();
+    assert_eq!(
+        result.best_epoch,
+        state["best_epoch"].as_u64().map(|e| e as usize)
+    );
+    assert!(r1
+        .to_markdown()
+        .contains(&format!("Best epoch per fold: {}\n", state["best_epoch"])));
     for (target, method) in [
         (Target::Speed, "semapp2/poisson+log-linear"),
         (Target::Speed, "semapp2/mae+log-linear@shrink"),
@@ -481,6 +497,55 @@ fn reports_give_the_information_gain_over_the_class_prior() {
     }
     let md = std::fs::read_to_string(tmp.path().join("report.md")).unwrap();
     assert!(md.contains("info gain (nats)"), "{md}");
+}
+
+/// Scores equal up to the rounding of f32 predictions are ties, not wins,
+/// and stay out of the signed-rank test: a network that kept its prior
+/// must not win a map by 1e-9 m/s.
+#[test]
+fn pairwise_wins_ignore_rounding() {
+    use semapp_core::eval::report::{CrossvalReport, MapResult, MetricRow};
+    let mut cfg = config();
+    cfg.target = Target::Speed;
+    cfg.methods = vec![Method::ClassPrior, Method::LogLinear];
+    let result = |test: &str, method: &str, mae: f64| MapResult {
+        test: test.into(),
+        method: method.into(),
+        train: vec![],
+        val: vec![],
+        metrics: MetricRow {
+            spatial_emd_method: None,
+            values: [("speed_mae_mps", mae), ("speed_rmse_mps", mae)]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect(),
+        },
+        seconds: 0.0,
+        curve: vec![],
+        best_epoch: None,
+        correction_weights: vec![],
+        prior_mixes: vec![],
+    };
+    // Map a: equal to 1e-9 (a tie); b: class prior better; c, d: log-linear better.
+    let scores = [
+        ("a", 0.5, 0.5 + 1e-9),
+        ("b", 0.4, 0.6),
+        ("c", 0.9, 0.6),
+        ("d", 1.0, 0.2),
+    ];
+    let mut results = Vec::new();
+    for (t, cp, ll) in scores {
+        results.push(result(t, "class-prior", cp));
+        results.push(result(t, "log-linear", ll));
+    }
+    let report = CrossvalReport::build(&cfg, results);
+    let row = &report.pairwise[0];
+    assert_eq!((row.a_wins, row.b_wins, row.ties), (1, 2, 1));
+    // The exact test over the three untied maps: ranks 1 (b), 2 (c), 3 (d)
+    // with signs -, +, +, the smaller rank sum 1; 4 of the 8 sign patterns
+    // have a smaller sum of at most 1 (with map a as rank 1 it would be 10
+    // of 16).
+    assert_eq!(row.wilcoxon_p, Some(0.5));
 }
 
 #[test]

@@ -21,7 +21,7 @@ With --versus FOLDER METHOD: per map (leave-one-scene-out for a FOLDER
 ending in "scene", else leave-one-map-out), METHOD of that
 folder's report beside semapp2 and the baselines, with exact Wilcoxon p.
 With --alone FOLDER METHOD: the same against that folder's baselines only
-(e.g. the network on stops).
+(e.g. the network on stops; on speed, its MAE in m/s).
 With --routes map|scene: per map, routes-map/ (or routes-scene/), where
 the log-linear model has the route-flow feature: its network and its
 log-linear model beside the class prior and, from map/ (scene/), the
@@ -110,6 +110,12 @@ def seeds(report):
     print("| mean | %s | |" % " | ".join(means))
 
 
+def diff(a, b):
+    """a - b, or 0 where the two agree to the rounding of the f32
+    predictions they come from (relative 1e-6; the report's ties)."""
+    return 0.0 if abs(a - b) <= 1e-6 * max(abs(a), abs(b)) else a - b
+
+
 def signed_rank_p(diffs):
     """Two-sided exact Wilcoxon signed-rank p-value (zeros dropped, ties
     given mean ranks), by enumerating every sign pattern."""
@@ -140,16 +146,22 @@ def signed_rank_p(diffs):
 def other_network(root, folder, method, alone=False):
     """Per map: `method` of `folder` against semapp2 (seed 0, the 3-seed
     ensemble) and the baselines of the same folds, with exact Wilcoxon p;
-    `alone`: against the baselines of `folder` only (another target)."""
+    `alone`: against the baselines of `folder` only (another target; for
+    speed the metric is the MAE in m/s, and the median speed is a
+    baseline too)."""
     reports = [load(root / folder)]
+    speed = reports[0]["config"]["target"] == "speed"
+    metric = "speed_mae_mps" if speed else "kl"
     others = [("class-prior", "class prior"), ("log-linear", "log-linear")]
+    if speed:
+        others = [("uniform", "median speed")] + others
     if not alone:
         reports.append(load(root / ("scene" if folder.endswith("scene") else "map")))
         others = [(NET, "semapp2 seed 0"), (NET + "-ens3", "semapp2, 3 seeds")] + others
     kl = {}
     for rep in reports:
         for r in rep["per_map"]:
-            kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+            kl.setdefault(r["test"], {})[r["method"]] = r["metrics"][metric]
     print("| map | %s | %s |" % (method, " | ".join(n for _, n in others)))
     print("| --- |" + " --- |" * (len(others) + 1))
     for test in sorted(kl):
@@ -161,7 +173,7 @@ def other_network(root, folder, method, alone=False):
                                     " | ".join("%.3f" % mean([v[m] for v in kl.values()]) for m, _ in others)))
     wins = []
     for m, name in others:
-        d = [v[m] - v[method] for v in kl.values()]
+        d = [diff(v[m], v[method]) for v in kl.values()]
         wins.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
     print("| %s better on | | %s |" % (method, " | ".join(wins)))
 
@@ -198,7 +210,7 @@ def routes(root, proto):
             if i <= a:
                 row.append("")
                 continue
-            d = [kl[t][i] - kl[t][a] for t in maps]
+            d = [diff(kl[t][i], kl[t][a]) for t in maps]
             row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
         print("| %s better on | %s |" % (cols[a][2], " | ".join(row)))
 
@@ -244,7 +256,7 @@ def shrink(root, proto):
             if b.startswith(NET) and b not in base:
                 row.append("")
                 continue
-            d = [kl[t][b] - kl[t][a] for t in maps]
+            d = [diff(kl[t][b], kl[t][a]) for t in maps]
             row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
         print("| %s better on | %s | |" % (name, " | ".join(row)))
 
@@ -291,7 +303,7 @@ def variants(root, folder, only=()):
             if b.startswith(NET) and (b == a or b != base):
                 row.append("")
                 continue
-            d = [kl[t][b] - kl[t][a] for t in maps]
+            d = [diff(kl[t][b], kl[t][a]) for t in maps]
             row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
         print("| %s better on | %s | |" % (name(a), " | ".join(row)))
 

@@ -318,11 +318,15 @@ fn run_fold_at(
         if res_path.exists() {
             observer.on_task(fi, cfg.folds.len(), test_name, &label, true);
             let mut r: MapResult = read_json(&res_path)?;
-            // Results written before learning curves were kept: the
-            // run's own state has them.
-            let state = fold_dir.join(&label).join("state.json");
-            if r.curve.is_empty() && state.exists() {
-                r.curve = read_json::<RunState>(&state)?.history;
+            // Results written before learning curves and best epochs were
+            // kept: the run's own state has them.
+            let state = fold_dir.join(method.run_label(0)).join("state.json");
+            if (r.curve.is_empty() || r.best_epoch.is_none()) && state.exists() {
+                let state: RunState = read_json(&state)?;
+                if r.curve.is_empty() {
+                    r.curve = state.history;
+                }
+                r.best_epoch.get_or_insert(state.best_epoch);
             }
             results.push(r);
             continue;
@@ -330,6 +334,7 @@ fn run_fold_at(
         observer.on_task(fi, cfg.folds.len(), test_name, &label, false);
         let start = Instant::now();
         let mut curve = Vec::new();
+        let mut best_epoch = None;
         let mut correction_weights = Vec::new();
         let mut prior_mixes = Vec::new();
         let prediction = match method {
@@ -384,9 +389,10 @@ fn run_fold_at(
                     } else {
                         Trainer::create(tc, &run_dir, device.clone())?
                     };
-                    let history = trainer.run(scenes, observer)?.history;
+                    let state = trainer.run(scenes, observer)?;
                     if k == 0 {
-                        curve = history;
+                        curve = state.history;
+                        best_epoch = Some(state.best_epoch);
                     }
                     let mut predictor = Predictor::load(&run_dir, false, device.clone())?
                         .with_stitching(stitching.clone());
@@ -465,6 +471,7 @@ fn run_fold_at(
             metrics,
             seconds: start.elapsed().as_secs_f64(),
             curve,
+            best_epoch,
             correction_weights,
             prior_mixes,
         };

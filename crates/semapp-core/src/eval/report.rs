@@ -135,6 +135,10 @@ pub struct MapResult {
     /// A network's training history, epoch by epoch (its learning curve).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub curve: Vec<EpochRecord>,
+    /// The epoch whose weights predicted (of the first member): 0 when no
+    /// epoch beat the untrained network, i.e. the prior it corrects.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best_epoch: Option<usize>,
     /// The correction weight each member of a `@shrink` network predicted
     /// with, as chosen on the fold's validation maps.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -143,6 +147,14 @@ pub struct MapResult {
     /// as chosen on the fold's validation maps.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub prior_mixes: Vec<f64>,
+}
+
+/// Two scores of one map that differ by no more than the rounding of the
+/// f32 predictions they come from (relative 1e-6): a tie, not a win, and
+/// left out of the signed-rank test as a zero difference is. A network
+/// that kept its prior scores the prior's value up to such rounding.
+pub fn same_score(x: f64, y: f64) -> bool {
+    (x - y).abs() <= 1e-6 * x.abs().max(y.abs())
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -267,8 +279,25 @@ impl CrossvalReport {
                         eb.push(v);
                     }
                 }
-                let a_wins = ka.iter().zip(&kb).filter(|(x, y)| x < y).count();
-                let b_wins = ka.iter().zip(&kb).filter(|(x, y)| x > y).count();
+                let a_wins = ka
+                    .iter()
+                    .zip(&kb)
+                    .filter(|(x, y)| x < y && !same_score(**x, **y))
+                    .count();
+                let b_wins = ka
+                    .iter()
+                    .zip(&kb)
+                    .filter(|(x, y)| x > y && !same_score(**x, **y))
+                    .count();
+                let untied = |a: &[f64], b: &[f64]| -> (Vec<f64>, Vec<f64>) {
+                    a.iter()
+                        .zip(b)
+                        .filter(|(x, y)| !same_score(**x, **y))
+                        .map(|(x, y)| (*x, *y))
+                        .unzip()
+                };
+                let (ka_p, kb_p) = untied(&ka, &kb);
+                let (ea_p, eb_p) = untied(&ea, &eb);
                 pairwise.push(Pairwise {
                     a: a.clone(),
                     b: b.clone(),
@@ -277,9 +306,9 @@ impl CrossvalReport {
                     a_wins,
                     b_wins,
                     ties: ka.len() - a_wins - b_wins,
-                    wilcoxon_p: wilcoxon_signed_rank(&ka, &kb),
+                    wilcoxon_p: wilcoxon_signed_rank(&ka_p, &kb_p),
                     second_metric: second.to_string(),
-                    wilcoxon_p_second: wilcoxon_signed_rank(&ea, &eb),
+                    wilcoxon_p_second: wilcoxon_signed_rank(&ea_p, &eb_p),
                 });
             }
         }
@@ -343,6 +372,9 @@ impl CrossvalReport {
             let best: Vec<String> = runs
                 .iter()
                 .map(|r| {
+                    if let Some(e) = r.best_epoch {
+                        return e.to_string();
+                    }
                     let sel = |x: &EpochRecord| x.val_kl.unwrap_or(x.val_loss);
                     let (i, _) =
                         r.curve

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from table import signed_rank_p  # noqa: E402
+from table import diff, signed_rank_p  # noqa: E402
 
 
 def kl(folder, method):
@@ -23,7 +23,7 @@ def main():
     fa, ma, fb, mb = sys.argv[1:5]
     a, b = kl(fa, ma), kl(fb, mb)
     maps = sorted(set(a) & set(b))
-    d = [a[m] - b[m] for m in maps]
+    d = [diff(a[m], b[m]) for m in maps]
     mean = lambda xs: sum(xs) / len(xs)
     print("%s %s %.4f | %s %s %.4f | B lower on %d/%d (p %.3g)" % (
         fa, ma, mean([a[m] for m in maps]), fb, mb, mean([b[m] for m in maps]),
