@@ -62,6 +62,7 @@ fn config() -> CrossvalConfig {
         ground: GroundDistanceName::Manhattan,
         dataset: String::new(),
         group_by: GroupBy::Map,
+        val_group_by: GroupBy::Map,
         loglinear: LogLinearConfig::default(),
         selection: Selection::ValKl,
     }
@@ -380,17 +381,22 @@ fn test_map_ground_truth_never_reaches_a_prediction() {
     }
 }
 
+/// Six maps of three places: p (three views), q (two) and r (one).
+fn three_places() -> Vec<semapp_core::dataset::Scene> {
+    ["p0", "p1", "p2", "q0", "q1", "r0"]
+        .iter()
+        .enumerate()
+        .map(|(i, n)| stripes(n, i))
+        .collect()
+}
+
 #[test]
 fn scene_grouping_keeps_sibling_views_out_of_training() {
     assert_eq!(scene_of("stanford_coupa3"), "stanford_coupa");
     assert_eq!(scene_of("stanford_gates12"), "stanford_gates");
     assert_eq!(scene_of("plaza"), "plaza");
     assert_eq!(scene_of("42"), "42");
-    let scenes: Vec<_> = ["p0", "p1", "p2", "q0", "q1", "r0"]
-        .iter()
-        .enumerate()
-        .map(|(i, n)| stripes(n, i))
-        .collect();
+    let scenes = three_places();
     let mut cfg = config();
     cfg.val_count = 1;
     let (train, val) = fold_split(&cfg, &scenes, "p1");
@@ -400,6 +406,60 @@ fn scene_grouping_keeps_sibling_views_out_of_training() {
     let used: Vec<&String> = train.iter().chain(&val).collect();
     assert_eq!(used.len(), 3, "{used:?}");
     assert!(used.iter().all(|n| !n.starts_with('p')), "{used:?}");
+}
+
+/// Validation by scene takes whole places that fit in the validation count,
+/// so that no validation map shares its place with a training map; a fold
+/// with no such place is refused before anything trains.
+#[test]
+fn validation_by_scene_takes_whole_places() {
+    let scenes = three_places();
+    let mut cfg = config();
+    cfg.val_group_by = GroupBy::Scene;
+    cfg.val_count = 2;
+    // p has three maps: only q fits two, whatever the draw.
+    for seed in 0..8 {
+        cfg.seed = seed;
+        let (train, mut val) = fold_split(&cfg, &scenes, "r0");
+        val.sort();
+        assert_eq!(val, ["q0", "q1"], "seed {seed}");
+        assert_eq!(train, ["p0", "p1", "p2"], "seed {seed}");
+    }
+    // Three: p or q, whichever the draw meets first, never a part of one.
+    let mut seen = std::collections::BTreeSet::new();
+    cfg.val_count = 3;
+    for seed in 0..16 {
+        cfg.seed = seed;
+        let (train, mut val) = fold_split(&cfg, &scenes, "r0");
+        val.sort();
+        assert!(val == ["p0", "p1", "p2"] || val == ["q0", "q1"], "{val:?}");
+        assert!(train
+            .iter()
+            .all(|t| val.iter().all(|v| scene_of(t) != scene_of(v))));
+        assert_eq!(train.len() + val.len(), 5);
+        seen.insert(val.len());
+    }
+    assert_eq!(seen.len(), 2, "16 seeds draw both places");
+    // By map, the same draw as before validation by scene existed: the
+    // first val_count maps of the shuffled pool.
+    cfg.val_group_by = GroupBy::Map;
+    let (train, val) = fold_split(&cfg, &scenes, "r0");
+    assert_eq!(val.len(), 3);
+    assert_eq!(train.len(), 2);
+    // No place of one map: nothing to validate on, refused.
+    cfg.val_group_by = GroupBy::Scene;
+    cfg.val_count = 1;
+    cfg.folds = vec!["r0".into()];
+    let tmp = tempfile::tempdir().unwrap();
+    let err = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap_err();
+    assert!(
+        err.to_string().contains("no place of at most 1 maps"),
+        "{err}"
+    );
+    assert!(
+        !tmp.path().join("crossval.json").exists(),
+        "nothing written"
+    );
 }
 
 /// A cross-fitted prior gives each training map the prior fitted without

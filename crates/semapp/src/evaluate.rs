@@ -113,6 +113,11 @@ pub struct CrossvalArgs {
     /// videos of one place each, so "map" lets a model memorise a sibling of its test map).
     #[arg(long, default_value = "map")]
     pub group_by: GroupBy,
+    /// What the validation maps are drawn as: "map" (any --val maps), or "scene" (whole places
+    /// of at most --val maps together, so that the best epoch, @shrink and @mix are chosen on
+    /// places no training map shows; the rest of a place that does not fit trains).
+    #[arg(long, default_value = "map")]
+    pub val_by: GroupBy,
     /// L2 penalty of the log-linear baseline (on standardised features).
     #[arg(long, default_value_t = LogLinearConfig::default().l2)]
     pub loglinear_l2: f64,
@@ -360,6 +365,7 @@ fn crossval_setup(
             .display()
             .to_string(),
         group_by: a.group_by,
+        val_group_by: a.val_by,
         selection: f.selection(),
         loglinear: loglinear_config(a)?,
     };

@@ -343,6 +343,11 @@ pub struct CrossvalConfig {
     /// Which maps a fold keeps out of training besides its test map.
     #[serde(default)]
     pub group_by: GroupBy,
+    /// What the validation maps are drawn as: single maps, or whole places
+    /// (`Scene`: no validation map shares its place with a training map, so
+    /// choices made on them are made for places the network has not seen).
+    #[serde(default)]
+    pub val_group_by: GroupBy,
     /// The log-linear baseline's features and penalty (also the networks'
     /// prior when they use it).
     #[serde(default)]

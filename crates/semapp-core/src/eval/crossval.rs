@@ -81,7 +81,10 @@ pub trait CrossvalObserver: TrainObserver {
     fn on_result(&self, _result: &MapResult) {}
 }
 
-/// The split of one fold: the same for every method.
+/// The split of one fold, `(train, validation)`: the same for every method.
+/// Validation maps are drawn by seed from the maps the fold's grouping does
+/// not keep out; by scene ([`CrossvalConfig::val_group_by`]) they are whole
+/// places of at most `val_count` maps together, possibly fewer.
 pub fn fold_split(
     cfg: &CrossvalConfig,
     scenes: &[Scene],
@@ -98,8 +101,27 @@ pub fn fold_split(
     // scene_seed(0, name) is the plain FNV-1a hash of the name.
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ scene_seed(0, test));
     pool.shuffle(&mut rng);
-    let val: Vec<String> = pool.iter().take(cfg.val_count).cloned().collect();
-    let mut train: Vec<String> = pool.into_iter().skip(cfg.val_count).collect();
+    // Whole groups in the shuffled order of their first map, each taken if
+    // it still fits in val_count (by map: the first val_count maps).
+    let mut val: Vec<String> = Vec::new();
+    let mut tried: Vec<&str> = Vec::new();
+    for name in &pool {
+        if val.len() == cfg.val_count {
+            break;
+        }
+        if tried.iter().any(|t| cfg.val_group_by.same_group(t, name)) {
+            continue;
+        }
+        tried.push(name);
+        let group: Vec<&String> = pool
+            .iter()
+            .filter(|m| cfg.val_group_by.same_group(m, name))
+            .collect();
+        if val.len() + group.len() <= cfg.val_count {
+            val.extend(group.into_iter().cloned());
+        }
+    }
+    let mut train: Vec<String> = pool.into_iter().filter(|n| !val.contains(n)).collect();
     train.sort();
     (train, val)
 }
@@ -221,6 +243,21 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
             return Err(CrossvalError::Setup(format!(
                 "{}: @shrink and @mix choose by KL on the validation maps, which speed has not",
                 m.label()
+            )));
+        }
+    }
+    let trains_networks = cfg
+        .methods
+        .iter()
+        .any(|m| matches!(m, Method::Network { .. }));
+    for test_name in &cfg.folds {
+        let (_, val) = fold_split(cfg, scenes, test_name);
+        if trains_networks && cfg.val_count > 0 && val.is_empty() {
+            return Err(CrossvalError::Setup(format!(
+                "fold {test_name}: no place of at most {} maps is left to validate on \
+                 (validation by scene takes whole places): raise the validation count or \
+                 validate by map",
+                cfg.val_count
             )));
         }
     }
