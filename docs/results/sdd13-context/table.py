@@ -8,6 +8,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --routes map|scene
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --shrink map|scene
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --variants FOLDER [VARIANT ...]
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --against FOLDER OTHER [VARIANT ...]
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
@@ -38,6 +39,10 @@ network on the route-flow prior in FOLDER's report (seeds, ensembles,
 the correction weights and prior shares chosen, and the baselines, with
 exact Wilcoxon p of each against the baselines and against the variant
 it adds @shrink or @mix to.
+With --against FOLDER OTHER [VARIANT ...]: per map, each variant and
+baseline of FOLDER beside the same method in OTHER (the same folds run
+another way, e.g. validated by place), with exact Wilcoxon p of FOLDER's
+against OTHER's.
 Standard library only.
 """
 import json
@@ -308,8 +313,43 @@ def variants(root, folder, only=()):
         print("| %s better on | %s | |" % (name(a), " | ".join(row)))
 
 
+def against(root, folder, other, only=()):
+    """Per map: each network variant (all, or those in `only`) and baseline
+    of FOLDER beside the same method of OTHER, and FOLDER's wins over
+    OTHER's with exact Wilcoxon p."""
+    reps = [load(root / folder), load(root / other)]
+    kl = [{}, {}]
+    for side, rep in enumerate(reps):
+        for r in rep["per_map"]:
+            kl[side].setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    name = lambda m: m[len(NET):].lstrip("-") or "network" if m.startswith(NET) else m
+    methods = [s["method"] for s in reps[0]["summary"]]
+    methods = [m for m in methods if not m.startswith(NET) or not only or name(m) in only]
+    maps = sorted(kl[0])
+    methods = [m for m in methods if all(m in kl[s].get(t, {}) for s in (0, 1) for t in maps)]
+    print("| map | %s |" % " | ".join("%s, %s | %s, %s" % (name(m), folder, name(m), other)
+                                      for m in methods))
+    print("| --- |" + " --- |" * (2 * len(methods)))
+    for t in maps:
+        print("| %s | %s |" % (t.replace("stanford_", ""),
+                               " | ".join("%.3f | %.3f" % (kl[0][t][m], kl[1][t][m]) for m in methods)))
+    mean = lambda xs: sum(xs) / len(xs)
+    print("| mean | %s |" % " | ".join("%.3f | %.3f" % (mean([kl[0][t][m] for t in maps]),
+                                                         mean([kl[1][t][m] for t in maps]))
+                                       for m in methods))
+    row = []
+    for m in methods:
+        d = [diff(kl[1][t][m], kl[0][t][m]) for t in maps]
+        row.append("%d/%d (p %.3g) | " % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
+    print("| %s better on | %s" % (folder, " | ".join(row)))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--against" in sys.argv:
+        rest = sys.argv[sys.argv.index("--against") + 1:]
+        against(root, rest[0], rest[1], rest[2:])
+        return
     if "--variants" in sys.argv:
         rest = sys.argv[sys.argv.index("--variants") + 1:]
         variants(root, rest[0], rest[1:])
