@@ -4,7 +4,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --seeds [map|scene]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --versus mae-map METHOD
-    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --alone stops-map METHOD
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --alone stops-map METHOD [OTHER_FOLDER OTHER_METHOD]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --routes map|scene
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --shrink map|scene
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --variants FOLDER [VARIANT ...]
@@ -22,7 +22,9 @@ With --versus FOLDER METHOD: per map (leave-one-scene-out for a FOLDER
 ending in "scene", else leave-one-map-out), METHOD of that
 folder's report beside semapp2 and the baselines, with exact Wilcoxon p.
 With --alone FOLDER METHOD: the same against that folder's baselines only
-(e.g. the network on stops; on speed, its MAE in m/s).
+(e.g. the network on stops; on speed, its MAE in m/s). Either with
+OTHER_FOLDER OTHER_METHOD after METHOD: that run's method beside them too,
+on the test maps FOLDER has (e.g. CNN-31 beside semapp2 on the same folds).
 With --routes map|scene: per map, routes-map/ (or routes-scene/), where
 the log-linear model has the route-flow feature: its network and its
 log-linear model beside the class prior and, from map/ (scene/), the
@@ -148,7 +150,7 @@ def signed_rank_p(diffs):
     return extreme / (1 << n)
 
 
-def other_network(root, folder, method, alone=False):
+def other_network(root, folder, method, alone=False, beside=None):
     """Per map: `method` of `folder` against semapp2 (seed 0, the 3-seed
     ensemble) and the baselines of the same folds, with exact Wilcoxon p;
     `alone`: against the baselines of `folder` only (another target; for
@@ -167,6 +169,15 @@ def other_network(root, folder, method, alone=False):
     for rep in reports:
         for r in rep["per_map"]:
             kl.setdefault(r["test"], {})[r["method"]] = r["metrics"][metric]
+    if beside:
+        # Another run's method on the same test maps (its folds must be
+        # these: the same grouping, seed and validation draw).
+        other_folder, other_method = beside
+        label = "%s (%s)" % (other_method, other_folder)
+        for r in load(root / other_folder)["per_map"]:
+            if r["method"] == other_method and r["test"] in kl:
+                kl[r["test"]][label] = r["metrics"][metric]
+        others = [(label, label)] + others
     print("| map | %s | %s |" % (method, " | ".join(n for _, n in others)))
     print("| --- |" + " --- |" * (len(others) + 1))
     for test in sorted(kl):
@@ -364,8 +375,10 @@ def main():
         return
     for flag in ("--versus", "--alone"):
         if flag in sys.argv:
-            folder, method = sys.argv[sys.argv.index(flag) + 1:][:2]
-            other_network(root, folder, method, alone=flag == "--alone")
+            rest = sys.argv[sys.argv.index(flag) + 1:]
+            folder, method = rest[:2]
+            beside = rest[2:4] if len(rest) >= 4 else None
+            other_network(root, folder, method, alone=flag == "--alone", beside=beside)
             return
     if "--seeds" in sys.argv:
         rest = sys.argv[sys.argv.index("--seeds") + 1:]
