@@ -24,7 +24,8 @@ folder's report beside semapp2 and the baselines, with exact Wilcoxon p.
 With --alone FOLDER METHOD: the same against that folder's baselines only
 (e.g. the network on stops; on speed, its MAE in m/s). Either with
 OTHER_FOLDER OTHER_METHOD after METHOD: that run's method beside them too,
-on the test maps FOLDER has (e.g. CNN-31 beside semapp2 on the same folds).
+on the test maps FOLDER has, refused unless its folds are the same (e.g.
+CNN-31 beside semapp2).
 With --routes map|scene: per map, routes-map/ (or routes-scene/), where
 the log-linear model has the route-flow feature: its network and its
 log-linear model beside the class prior and, from map/ (scene/), the
@@ -170,12 +171,15 @@ def other_network(root, folder, method, alone=False, beside=None):
         for r in rep["per_map"]:
             kl.setdefault(r["test"], {})[r["method"]] = r["metrics"][metric]
     if beside:
-        # Another run's method on the same test maps (its folds must be
-        # these: the same grouping, seed and validation draw).
+        # Another run's method on the same test maps, refused unless its
+        # folds are these (the same training and validation maps).
         other_folder, other_method = beside
         label = "%s (%s)" % (other_method, other_folder)
+        split = {r["test"]: (r["train"], sorted(r["val"])) for r in reports[0]["per_map"]}
         for r in load(root / other_folder)["per_map"]:
             if r["method"] == other_method and r["test"] in kl:
+                if (r["train"], sorted(r["val"])) != split[r["test"]]:
+                    sys.exit("%s: %s's fold differs from %s's" % (r["test"], other_folder, folder))
                 kl[r["test"]][label] = r["metrics"][metric]
         others = [(label, label)] + others
     print("| map | %s | %s |" % (method, " | ".join(n for _, n in others)))
