@@ -102,17 +102,17 @@ pub fn fold_split(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ scene_seed(0, test));
     pool.shuffle(&mut rng);
     // Whole groups in the shuffled order of their first map, each taken if
-    // it still fits in val_count (by map: the first val_count maps).
+    // it still fits in val_count (by map: the first val_count maps). A
+    // group met again is either taken already or still too large, as val
+    // only grows.
     let mut val: Vec<String> = Vec::new();
-    let mut tried: Vec<&str> = Vec::new();
     for name in &pool {
         if val.len() == cfg.val_count {
             break;
         }
-        if tried.iter().any(|t| cfg.val_group_by.same_group(t, name)) {
+        if val.contains(name) {
             continue;
         }
-        tried.push(name);
         let group: Vec<&String> = pool
             .iter()
             .filter(|m| cfg.val_group_by.same_group(m, name))
