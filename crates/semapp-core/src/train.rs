@@ -71,6 +71,11 @@ pub struct Recipe {
     /// CNN only: multiply the learning rate by this every `decay_every` steps.
     pub decay_rate: f64,
     pub decay_every: usize,
+    /// After every epoch, recompute the batch norms' statistics on this many
+    /// batches of training windows with dropout off, as the network will
+    /// predict (the CNN; 0: keep the running averages of training).
+    #[serde(default)]
+    pub bn_recalibration_batches: usize,
 }
 
 impl Recipe {
@@ -88,6 +93,7 @@ impl Recipe {
             patience: 15,
             decay_rate: 1.0,
             decay_every: 1,
+            bn_recalibration_batches: 0,
         }
     }
 
@@ -106,6 +112,7 @@ impl Recipe {
             patience: 15,
             decay_rate: 0.9985,
             decay_every: 10,
+            bn_recalibration_batches: 0,
         }
     }
 
@@ -762,6 +769,18 @@ impl Trainer {
                 net = optim.step(lr, net, grads);
                 total += lv * refs.len() as f64;
                 observer.on_step(step, lv, lr);
+            }
+            let recal = cfg.recipe.bn_recalibration_batches;
+            if recal > 0 {
+                let xs = order
+                    .chunks(bs)
+                    .take(recal)
+                    .map(|chunk| {
+                        let refs: Vec<SampleRef> = chunk.iter().map(|&i| train_refs[i]).collect();
+                        make_batch(&train, &refs, &spec.targets, &device).map(|b| b.x)
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                net = net.recalibrate_batch_norms(&xs);
             }
             let train_loss = total / train_refs.len().max(1) as f64;
             let val_loss = if val_refs.is_empty() {

@@ -65,6 +65,7 @@ fn config() -> CrossvalConfig {
         val_group_by: GroupBy::Map,
         loglinear: LogLinearConfig::default(),
         selection: Selection::ValKl,
+        cnn_dropout: None,
     }
 }
 
@@ -165,6 +166,30 @@ fn a_family_without_results_may_get_its_own_recipe() {
     // Once it has results, its recipe is fixed.
     with_cnn.cnn_recipe.epochs = 2;
     assert!(run_crossval(&with_cnn, &scenes, tmp.path(), Device::flex(), &Quiet).is_err());
+}
+
+#[test]
+fn the_cnn_trains_with_the_dropout_asked_for() {
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = config();
+    cfg.folds = vec!["a".into()];
+    cfg.methods = vec![Method::parse("semapp", 0.0).unwrap()];
+    cfg.cnn_recipe.epochs = 1;
+    cfg.cnn_dropout = Some(0.0);
+    run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
+    let run: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(tmp.path().join("folds/a/semapp-cnn31/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(run["model"]["arch"]["dropout"], 0.0, "{run}");
+    // Runs trained with one dropout are not mixed with another's (the
+    // preset's 0.349 here), as runs of another recipe are not.
+    cfg.cnn_dropout = None;
+    let err = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap_err();
+    assert!(err.to_string().contains("CNN dropout 0"), "{err}");
+    assert!(err.to_string().contains("0.349"), "{err}");
 }
 
 /// Pavement is walked at 1.4 m/s everywhere, terrain at 0.7 m/s on a

@@ -367,6 +367,7 @@ fn crossval_setup(
         group_by: a.group_by,
         val_group_by: a.val_by,
         selection: f.selection(),
+        cnn_dropout: f.cnn_dropout,
         loglinear: loglinear_config(a)?,
     };
     Ok((cfg, scenes, device))

@@ -100,6 +100,16 @@ pub struct TrainingFlags {
     /// step costs about ten tiny-ViT steps.
     #[arg(long, value_parser = at_least_one)]
     pub cnn_epochs: Option<usize>,
+    /// Dropout probability of the CNN (semapp) instead of its preset's (cnn31: 0.349, the
+    /// authors'; the Tiramisu sizes: 0.2). Its dropout sits before batch norms and max-pools,
+    /// which see other statistics when it is switched off to predict; 0 removes that gap.
+    #[arg(long, value_parser = probability)]
+    pub cnn_dropout: Option<f64>,
+    /// After every epoch of the CNN, recompute its batch norms' statistics on this many
+    /// batches of training windows with dropout off, as it predicts, instead of keeping the
+    /// running averages of training, which saw dropout (e.g. 16; 0, the default: off).
+    #[arg(long, value_name = "BATCHES")]
+    pub cnn_recalibrate_bn: Option<usize>,
     /// Crops per optimiser step (default 32).
     #[arg(long, value_parser = at_least_one)]
     pub batch: Option<usize>,
@@ -315,6 +325,13 @@ pub(crate) fn positive(s: &str) -> std::result::Result<f64, String> {
     }
 }
 
+pub(crate) fn probability(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(p) if (0.0..1.0).contains(&p) => Ok(p),
+        _ => Err(format!("\"{s}\" is not a probability in [0, 1)")),
+    }
+}
+
 fn non_negative(s: &str) -> std::result::Result<f64, String> {
     match s.parse::<f64>() {
         Ok(v) if v >= 0.0 && v.is_finite() => Ok(v),
@@ -335,6 +352,9 @@ impl TrainingFlags {
         }
         if let (ModelKind::Semapp, Some(e)) = (kind, self.cnn_epochs) {
             r.epochs = e;
+        }
+        if let (ModelKind::Semapp, Some(n)) = (kind, self.cnn_recalibrate_bn) {
+            r.bn_recalibration_batches = n;
         }
         if let Some(b) = self.batch {
             r.batch_size = b;
@@ -537,6 +557,11 @@ pub fn train(args: TrainArgs) -> Result<()> {
         args.flags.patch,
         args.flags.mask_ratio,
     )?;
+    let spec = match args.flags.cnn_dropout {
+        Some(p) if kind == ModelKind::Semapp => spec.with_dropout(p)?,
+        Some(_) => bail!("--cnn-dropout sets the CNN's dropout; {kind} has none"),
+        None => spec,
+    };
     let recipe = args.flags.recipe(kind);
     let objective = args.objective;
     let poisson = matches!(objective, Objective::Poisson { .. });

@@ -357,6 +357,9 @@ pub struct CrossvalConfig {
     /// validation loss).
     #[serde(default)]
     pub selection: Selection,
+    /// The CNN's dropout probability instead of its preset's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cnn_dropout: Option<f64>,
 }
 
 /// Serializable ground distance.

@@ -39,7 +39,7 @@ use crate::grid::Grid;
 use crate::io::at as io;
 use crate::io::{read_json, write_json};
 use crate::metrics::{score, speed_errors, MetricsError};
-use crate::models::{ModelKind, ModelSpec};
+use crate::models::{Arch, DenseNetConfig, DenseNetPreset, ModelKind, ModelSpec};
 use crate::objective::{Objective, TargetScale};
 use crate::predict::{scene_windows, PredictError, Predictor, CORRECTION_WEIGHTS, PRIOR_MIXES};
 use crate::rendering::{render_comparison, render_heatmap, render_semantics};
@@ -276,6 +276,7 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
             methods: cfg.methods.clone(),
             vit_recipe: cfg.vit_recipe.clone(),
             cnn_recipe: cfg.cnn_recipe.clone(),
+            cnn_dropout: cfg.cnn_dropout,
             ..old
         };
         if &expected != cfg {
@@ -410,6 +411,10 @@ fn run_fold_at(
                     cfg.patch,
                     *mask_ratio,
                 )?;
+                let spec = match cfg.cnn_dropout {
+                    Some(p) if *kind == ModelKind::Semapp => spec.with_dropout(p)?,
+                    _ => spec,
+                };
                 let windows = scene_windows(test, cfg.crop_size, cfg.stride)?;
                 // @shrink and @mix choose on the fold's validation maps, as
                 // the epoch was chosen: the test map is not looked at.
@@ -580,8 +585,21 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
     };
     let folds: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
     for m in &cfg.methods {
-        let Method::Network { kind, members, .. } = m else {
+        let Method::Network {
+            kind,
+            preset,
+            members,
+            ..
+        } = m
+        else {
             continue;
+        };
+        let dropout = match DenseNetPreset::parse(preset) {
+            Some(p) if *kind == ModelKind::Semapp => Some(
+                cfg.cnn_dropout
+                    .unwrap_or(DenseNetConfig::preset(p, 1, 1).dropout),
+            ),
+            _ => None,
         };
         let (recipe, family) = if *kind == ModelKind::Semapp {
             (&cfg.cnn_recipe, "CNN")
@@ -603,6 +621,16 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
                      than this command's; use the same training flags or another --out",
                     path.display()
                 )));
+            }
+            if let (Some(want), Arch::DenseNet(c)) = (dropout, &run.model.arch) {
+                if c.dropout != want {
+                    return Err(CrossvalError::Setup(format!(
+                        "{} was trained with CNN dropout {} (this command: {want}); \
+                         use the same --cnn-dropout or another --out",
+                        path.display(),
+                        c.dropout
+                    )));
+                }
             }
         }
     }

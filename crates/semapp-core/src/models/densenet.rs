@@ -299,6 +299,62 @@ impl DenseNet {
         self
     }
 
+    /// Every batch norm's running statistics recomputed as the mean of their
+    /// statistics over `batches` (inputs on the training device), computed
+    /// with dropout off, as the network predicts. Dropout sits before batch
+    /// norms and max-pools here, so the running averages of training
+    /// describe inputs that prediction never shows them. Dropout and
+    /// momentum are restored afterwards; the weights are unchanged.
+    pub fn recalibrate_batch_norms(self, batches: &[Tensor<4>]) -> Self {
+        if batches.is_empty() {
+            return self;
+        }
+        let dropout = self.dropout_prob();
+        let momentum = self.bn_momentum();
+        // Without gradients no graph keeps the activations alive; the batch
+        // norms still take their training path and update their statistics.
+        let mut net = self.no_grad().map_norms(0.0, 1.0);
+        for (k, x) in batches.iter().enumerate() {
+            // Momentum 1/(k+1): after batch k the running value is the
+            // mean of the k+1 batches' values.
+            net = net.map_norms(0.0, 1.0 / (k + 1) as f64);
+            let _ = net.logits(x.clone());
+        }
+        net.map_norms(dropout, momentum).set_require_grad(true)
+    }
+
+    fn dropout_prob(&self) -> f64 {
+        self.bottleneck
+            .layers
+            .first()
+            .map_or(0.0, |l| l.dropout.prob)
+    }
+
+    fn bn_momentum(&self) -> f64 {
+        self.bottleneck
+            .layers
+            .first()
+            .map_or(0.1, |l| l.bn.momentum)
+    }
+
+    /// Every dropout's probability set to `dropout`, every batch norm's momentum to `momentum`.
+    pub(crate) fn map_norms(mut self, dropout: f64, momentum: f64) -> Self {
+        let blocks = self
+            .down
+            .iter_mut()
+            .chain(std::iter::once(&mut self.bottleneck))
+            .chain(self.up.iter_mut());
+        for layer in blocks.flat_map(|b| b.layers.iter_mut()) {
+            layer.dropout.prob = dropout;
+            layer.bn.momentum = momentum;
+        }
+        for td in &mut self.down_td {
+            td.dropout.prob = dropout;
+            td.bn.momentum = momentum;
+        }
+        self
+    }
+
     /// Per-pixel probability of "occupied" for each target, `[B, out, H, W]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let logits = self.logits(x);

@@ -203,6 +203,26 @@ impl ModelSpec {
         })
     }
 
+    /// The same CNN with dropout probability `p` in its dense blocks and
+    /// transitions instead of its preset's (the ViTs have no dropout).
+    pub fn with_dropout(mut self, p: f64) -> Result<Self, ModelsError> {
+        if !(0.0..1.0).contains(&p) {
+            return Err(ModelsError::Config(format!(
+                "dropout {p} must be in [0, 1)"
+            )));
+        }
+        match &mut self.arch {
+            Arch::DenseNet(c) => c.dropout = p,
+            Arch::Vit(_) => {
+                return Err(ModelsError::Config(format!(
+                    "{} has no dropout to set (the CNN, semapp, has)",
+                    self.kind
+                )));
+            }
+        }
+        Ok(self)
+    }
+
     pub fn in_channels(&self) -> usize {
         match &self.arch {
             Arch::Vit(c) => c.in_channels,
@@ -243,6 +263,16 @@ impl Network {
         match self {
             Network::Vit(v) => v.log_intensity(x, mask),
             Network::DenseNet(d) => d.log_intensity(x),
+        }
+    }
+
+    /// Batch-norm statistics recomputed on `batches` as the network predicts
+    /// (the CNN's, see [`DenseNet::recalibrate_batch_norms`]); the ViTs use
+    /// layer norms, which keep no statistics, and are returned as they are.
+    pub fn recalibrate_batch_norms(self, batches: &[Tensor<4>]) -> Self {
+        match self {
+            Network::Vit(v) => Network::Vit(v),
+            Network::DenseNet(d) => Network::DenseNet(d.recalibrate_batch_norms(batches)),
         }
     }
 

@@ -283,3 +283,96 @@ fn warmup_then_cosine() {
         (learning_rate(&c, ModelKind::Semapp, 0.0, 25) - 1.51e-4 * 0.9985f64.powi(2)).abs() < 1e-15
     );
 }
+
+#[test]
+fn cnn_dropout_is_set_and_checked() {
+    let _g = lock();
+    let spec = |kind, preset| {
+        ModelSpec::new(
+            kind,
+            preset,
+            3,
+            vec![crate::dataset::Target::Occupancy],
+            16,
+            4,
+            0.0,
+        )
+        .unwrap()
+    };
+    let cnn = spec(ModelKind::Semapp, "cnn31");
+    let Arch::DenseNet(c) = &cnn.arch else {
+        panic!("cnn31 is a DenseNet")
+    };
+    assert_eq!(c.dropout, 0.349);
+    assert!(cnn.clone().with_dropout(1.0).is_err());
+    assert!(cnn.clone().with_dropout(-0.1).is_err());
+    assert!(spec(ModelKind::Semapp2, "tiny").with_dropout(0.0).is_err());
+    // Training-mode forwards draw dropout masks: two differ with dropout,
+    // and are the same computation without it.
+    let d = device().autodiff();
+    d.seed(3);
+    let x = Tensor::<4>::random([2, 3, 16, 16], Distribution::Uniform(0.0, 1.0), &d);
+    for (p, same) in [(0.5, false), (0.0, true)] {
+        let s = cnn.clone().with_dropout(p).unwrap();
+        let Arch::DenseNet(c) = &s.arch else {
+            panic!("still a DenseNet")
+        };
+        assert_eq!(c.dropout, p);
+        let net = s.init(&d).unwrap();
+        let a = to_vec(net.forward(x.clone(), None));
+        let b = to_vec(net.forward(x.clone(), None));
+        let max_diff = a
+            .iter()
+            .zip(&b)
+            .map(|(u, v)| (u - v).abs())
+            .fold(0.0, f32::max);
+        assert_eq!(
+            max_diff == 0.0,
+            same,
+            "dropout {p}: max difference {max_diff}"
+        );
+    }
+}
+
+#[test]
+fn recalibrated_batch_norms_predict_as_training_without_dropout() {
+    let _g = lock();
+    let plain = device();
+    let d = plain.clone().autodiff();
+    d.seed(5);
+    let spec = ModelSpec::new(
+        ModelKind::Semapp,
+        "cnn31",
+        3,
+        vec![crate::dataset::Target::Occupancy],
+        16,
+        4,
+        0.0,
+    )
+    .unwrap();
+    let x0 = Tensor::<4>::random([4, 3, 16, 16], Distribution::Uniform(0.0, 1.0), &plain);
+    let x = Tensor::<4>::from_data(x0.to_data(), &d);
+    let net = spec.init(&d).unwrap();
+    let Network::DenseNet(dn) = &net else {
+        panic!("cnn31 is a DenseNet")
+    };
+    // What training computes from x without dropout: x's batch statistics.
+    let as_trained = to_vec(dn.clone().map_norms(0.0, 0.1).log_intensity(x.clone()));
+    let gap = |v: &[f32]| {
+        v.iter()
+            .zip(&as_trained)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max)
+    };
+    // Fresh running statistics (mean 0, variance 1) are not those of x.
+    let before = to_vec(net.valid().log_intensity(x0.clone(), None));
+    assert!(gap(&before) > 1e-2, "{}", gap(&before));
+    // Recalibrated on x, predicting x is that computation.
+    let recal = net.recalibrate_batch_norms(std::slice::from_ref(&x));
+    let after = to_vec(recal.valid().log_intensity(x0, None));
+    assert!(gap(&after) < 1e-3, "{}", gap(&after));
+    // Dropout is back: training still drops out.
+    let a = to_vec(recal.forward(x.clone(), None));
+    let b = to_vec(recal.forward(x, None));
+    assert!(a.iter().zip(&b).any(|(u, v)| u != v));
+}
