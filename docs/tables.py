@@ -9,8 +9,9 @@ reports of docs/results/sdd13-context/ (new recipe and baselines, the same
 with route flow from routes-map/ and routes-scene/, the networks on it with
 a correction weight chosen on validation maps from shrink-map/ and
 shrink-scene/, the 3-seed ensemble without siblings from ens-scene/,
-and MAE-semapp2 with the
-new recipe from its mae-map/ and mae-scene/ folders) and the
+MAE-semapp2 with the
+new recipe from its mae-map/ and mae-scene/ folders, and CNN-31 with it
+from cnn-recal-map/ and cnn-recal-scene/ where they exist) and the
 paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-map-out
 only); the benchmark table from bench/results/latest.json. Each goes between
 its `<!-- name:begin -->` and `<!-- name:end -->` markers. Standard library only.
@@ -36,6 +37,11 @@ NAMES = {
     "mae-semapp2-tiny-m75": "MAE-semapp2 tiny (75 % masked), the paper's loss, 5 epochs",
     "semapp-cnn31": "CNN-31, the paper's loss (BCE), 2 epochs",
 }
+
+# In cnn-recal-map/ (and cnn-recal-scene/ where it ran): CNN-31 with the new
+# recipe on the route-flow prior, its batch norms recalibrated every epoch.
+CNN = ("semapp-cnn31-poisson-ll",
+       "CNN-31, Poisson loss, correcting the route-flow log-linear model, 3 epochs, batch norms recalibrated")
 
 # The same labels in routes-map/ and routes-scene/, where the log-linear
 # model (and so the network's prior) also has the route-flow feature.
@@ -134,6 +140,10 @@ def results_table():
     for m in methods(mae) if mae is not None else []:
         if m in NAMES and m not in order:
             rows.append("| " + " | ".join([NAMES[m]] + cell(mae, m) + cell(mae_scene, m)) + " |")
+    cnn, cnn_scene = (load(CONTEXT / "cnn-recal-map/report.json"),
+                      load(CONTEXT / "cnn-recal-scene/report.json"))
+    if cnn is not None:
+        rows.append("| " + " | ".join([CNN[1]] + cell(cnn, CNN[0]) + cell(cnn_scene, CNN[0])) + " |")
     if paper is not None:
         for m in methods(paper):
             if m in ("uniform", "class-prior", "log-linear"):
