@@ -142,6 +142,9 @@ def results_table():
             rows.append("| " + " | ".join([NAMES[m]] + cell(mae, m) + cell(mae_scene, m)) + " |")
     cnn, cnn_scene = (load(CONTEXT / "cnn-recal-map/report.json"),
                       load(CONTEXT / "cnn-recal-scene/report.json"))
+    if cnn is not None and cnn_scene is not None and (
+            set(kl_by_map(cnn_scene, CNN[0])) != set(kl_by_map(cnn, CNN[0]))):
+        cnn_scene = None  # a run still under way is not a row
     if cnn is not None:
         rows.append("| " + " | ".join([CNN[1]] + cell(cnn, CNN[0]) + cell(cnn_scene, CNN[0])) + " |")
     if paper is not None:
