@@ -152,6 +152,15 @@ pub enum Selection {
     ValKl,
 }
 
+impl std::fmt::Display for Selection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Selection::ValLoss => "validation loss",
+            Selection::ValKl => "validation KL",
+        })
+    }
+}
+
 /// The file of a run's cross-fitted training priors
 /// ([`TrainConfig::cross_fit_prior`]).
 pub const CROSS_FIT_PRIOR_FILE: &str = "prior-cross-fit.json";

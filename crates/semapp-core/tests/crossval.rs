@@ -867,3 +867,62 @@ fn concurrent_fold_tasks_merge_into_the_sequential_report() {
     );
     assert!(run_fold(&cfg, &scenes, &shared, 4, Device::flex(), &Quiet).is_err());
 }
+
+#[test]
+fn the_epoch_selection_binds_only_the_poisson_networks_already_run() {
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let mut cfg = config();
+    cfg.folds = vec!["a".into()];
+    cfg.vit_recipe.epochs = 1;
+    // The paper's objective chooses by validation loss whatever is asked,
+    // so a folder of its runs resumes under either selection.
+    let paper = tempfile::tempdir().unwrap();
+    cfg.methods = vec![Method::parse("semapp2", 0.0).unwrap(), Method::Uniform];
+    cfg.selection = Selection::ValLoss;
+    run_crossval(&cfg, &scenes, paper.path(), Device::flex(), &Quiet).unwrap();
+    cfg.selection = Selection::ValKl;
+    run_crossval(&cfg, &scenes, paper.path(), Device::flex(), &Quiet).unwrap();
+    // A Poisson network's epoch was chosen by it: another selection is
+    // refused, for the folder and for the network's own run.
+    let poisson = tempfile::tempdir().unwrap();
+    cfg.methods = vec![Method::parse("semapp2/poisson+class-prior", 0.0).unwrap()];
+    run_crossval(&cfg, &scenes, poisson.path(), Device::flex(), &Quiet).unwrap();
+    let run: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            poisson
+                .path()
+                .join("folds/a/semapp2-tiny-poisson-cp/config.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(run["selection"], "val_kl", "{run}");
+    cfg.selection = Selection::ValLoss;
+    let err = run_crossval(&cfg, &scenes, poisson.path(), Device::flex(), &Quiet).unwrap_err();
+    assert!(err.to_string().contains("another configuration"), "{err}");
+    // Joining the paper's folder, the Poisson network's run is checked too.
+    cfg.methods = vec![Method::parse("semapp2/poisson+class-prior", 0.0).unwrap()];
+    std::fs::create_dir_all(paper.path().join("folds/a")).unwrap();
+    copy_dir(
+        &poisson.path().join("folds/a/semapp2-tiny-poisson-cp"),
+        &paper.path().join("folds/a/semapp2-tiny-poisson-cp"),
+    );
+    let err = run_crossval(&cfg, &scenes, paper.path(), Device::flex(), &Quiet).unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("chose its best epoch by validation KL")
+            && err.to_string().contains("this command: by validation loss"),
+        "{err}"
+    );
+}
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}

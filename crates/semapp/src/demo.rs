@@ -15,16 +15,17 @@ use crate::evaluate::CrossvalArgs;
 
 #[derive(Args)]
 #[command(
-    after_help = "Full demo: 6 scenes of 64 m, 3 folds, 10-15 minutes on 2 cores (ViT 20 epochs, \
-    CNN 3). --quick: 4 scenes of 40 m, 2 folds, about 2 minutes (ViT 10 epochs, CNN 2). Both \
-    train on 32x32-cell crops with Hellinger targets: enough to show the pipeline, not to reach \
+    after_help = "Full demo: 6 scenes of 64 m, 3 folds, about 5 minutes on 2 cores (ViT 20 epochs, \
+    CNN 3). --quick: 4 scenes of 40 m, 2 folds, about 1 minute (ViT 10 epochs, CNN 2). Both \
+    train on 32x32-cell crops, each network correcting the log-linear model with the Poisson \
+    loss (best epoch by validation KL): enough to show the pipeline, not to reach \
     the networks' best (docs/results/sim-occupancy/ has a longer run)."
 )]
 pub struct DemoArgs {
     /// Output folder (simulation, dataset, cross-validation report).
     #[arg(long, default_value = "semapp-demo")]
     pub out: PathBuf,
-    /// The short version (about 2 minutes; what CI runs).
+    /// The short version (about 1 minute; what CI runs).
     #[arg(long)]
     pub quick: bool,
 }
@@ -111,7 +112,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         "--out",
         &out,
         "--models",
-        "semapp2,semapp,uniform,class-prior,log-linear",
+        "semapp2/poisson+log-linear,semapp/poisson+log-linear,uniform,class-prior,log-linear",
         "--folds",
         plan.folds,
         "--val",
@@ -128,9 +129,6 @@ pub fn run(args: DemoArgs) -> Result<()> {
         "8",
         "--crop-size",
         "32",
-        // Hellinger loss: clearly better than max-scaled MSE on these scenes (docs/sim.md).
-        "--target-scale",
-        "sqrt",
     ])
     .context("internal: demo cross-validation flags")?;
     let report = crate::evaluate::crossval(&line.args)?;

@@ -57,8 +57,8 @@ pub struct AblationArgs {
     after_help = "Methods: semapp2[:preset][/objective], mae-semapp2[:preset][/objective],\n\
     semapp[:preset][/objective], uniform, class-prior, log-linear (multi-scale class context, fitted by\n\
     maximum likelihood on the fold's training maps).\n\
-    Objectives: paper (default), poisson, poisson+class-prior, poisson+log-linear, and for --target speed mae,\n\
-    mae+class-prior, mae+log-linear (see `semapp train --help`), e.g. semapp2/poisson+log-linear. Options after a network: @tta (predict each window under the 8\n\
+    Objectives: paper (a network named without one), poisson, poisson+class-prior, poisson+log-linear, and for\n\
+    --target speed mae, mae+class-prior, mae+log-linear (see `semapp train --help`), e.g. semapp2/poisson+log-linear. Options after a network: @tta (predict each window under the 8\n\
     symmetries of the square, averaged), @taper (weight overlapping windows towards their centres), @ensN\n\
     (N networks from consecutive seeds, their distributions averaged), @seedK (seeds start at seed + K),\n\
     @init=RUN (every fold's training starts from that run's weights), @shrink (each network's correction to its\n\
@@ -69,16 +69,20 @@ pub struct AblationArgs {
     Every report has an information-gain column: KL(class prior) - KL(method).\n\
     CPU-sized defaults as `semapp train` (12 epochs, 24 windows per map); --paper for the paper's sizes.\n\
     A killed run resumes from its finished (fold, method) pairs when started again with the same arguments.\n\n\
-    Example:\n  semapp eval crossval --data data/sdd13 --models semapp2,mae-semapp2,semapp,uniform,class-prior \\\n    \
-    --target occupancy --out results/sdd13-occupancy"
+    Examples:\n  semapp eval crossval --data data/sdd13 --loglinear-routes --out results/sdd13   \
+    # the default methods\n  \
+    semapp eval crossval --data data/sdd13 --models semapp2,mae-semapp2,semapp,uniform,class-prior \\\n    \
+    --epochs 5 --cnn-epochs 2 --crops-per-scene 16 --out results/sdd13-occupancy   # the paper's objectives"
 )]
 pub struct CrossvalArgs {
     /// Dataset directory.
     #[arg(long)]
     pub data: PathBuf,
-    /// Comma-separated methods.
-    #[arg(long, default_value = "semapp2,mae-semapp2,semapp,uniform,class-prior")]
-    pub models: String,
+    /// Comma-separated methods. Default: semapp2 tiny correcting the log-linear model
+    /// (semapp2/poisson+log-linear; semapp2/mae+log-linear for speed) beside the three
+    /// baselines it must beat: uniform, class-prior, log-linear.
+    #[arg(long)]
+    pub models: Option<String>,
     /// Ground truth to predict and score: occupancy, dwell, stops (distributions: KL, EMD) or
     /// speed (m/s errors on the cells where someone passed).
     #[arg(long, default_value = "occupancy")]
@@ -137,6 +141,37 @@ pub struct CrossvalArgs {
     /// each, comma-separated (default 1.6).
     #[arg(long, requires = "loglinear_routes")]
     pub loglinear_route_radii: Option<String>,
+}
+
+impl CrossvalArgs {
+    /// `--models`, or the default for `--target`.
+    pub fn models(&self) -> String {
+        self.models.clone().unwrap_or_else(|| {
+            let objective = if self.target.is_distribution() {
+                "poisson"
+            } else {
+                "mae"
+            };
+            format!("semapp2/{objective}+log-linear,uniform,class-prior,log-linear")
+        })
+    }
+}
+
+/// Every network of a `--models` list with its preset replaced by `preset`
+/// (`semapp2:tiny/poisson+log-linear@tta` -> `semapp2:small/poisson+log-linear@tta`).
+fn with_preset(models: &str, preset: &str) -> String {
+    list(models)
+        .iter()
+        .map(|m| match m.as_str() {
+            "uniform" | "class-prior" | "log-linear" => m.clone(),
+            net => {
+                let (head, tail) = net.split_at(net.find(['/', '@']).unwrap_or(net.len()));
+                let kind = head.split(':').next().unwrap_or(head);
+                format!("{kind}:{preset}{tail}")
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(",")
 }
 
 impl CrossvalObserver for BarObserver {
@@ -223,14 +258,7 @@ fn ablation(a: &AblationArgs) -> Result<()> {
             "crop-size" => c.flags.crop_size = crate::train::crop_side(v).map_err(bad)?,
             "mask-ratio" => c.flags.mask_ratio = crate::train::mask_ratio(v).map_err(bad)?,
             "preset" => {
-                c.models = list(&c.models)
-                    .iter()
-                    .map(|m| match m.as_str() {
-                        "uniform" | "class-prior" | "log-linear" => m.clone(),
-                        net => format!("{}:{v}", net.split(':').next().unwrap_or(net)),
-                    })
-                    .collect::<Vec<_>>()
-                    .join(",");
+                c.models = Some(with_preset(&c.models(), v));
             }
             "data" => c.data = PathBuf::from(v),
             other => bail!("--vary {other}: use patch, crop-size, mask-ratio, preset or data"),
@@ -322,7 +350,7 @@ fn crossval_setup(
         .iter()
         .map(|n| Scene::read(&a.data.join(n)))
         .collect::<std::result::Result<_, _>>()?;
-    let methods: Vec<Method> = list(&a.models)
+    let methods: Vec<Method> = list(&a.models())
         .iter()
         .map(|m| Method::parse(m, a.flags.mask_ratio))
         .collect::<std::result::Result<_, _>>()?;
@@ -366,7 +394,8 @@ fn crossval_setup(
             .to_string(),
         group_by: a.group_by,
         val_group_by: a.val_by,
-        selection: f.selection(),
+        // Only the Poisson-objective networks choose (`CrossvalConfig::selection`).
+        selection: f.selection(semapp_core::objective::Objective::Poisson { prior: None }),
         cnn_dropout: f.cnn_dropout,
         loglinear: loglinear_config(a)?,
     };
@@ -384,4 +413,54 @@ fn crossval_fold(a: &CrossvalArgs) -> Result<Vec<MapResult>> {
         device,
         &BarObserver::new(),
     )?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Line {
+        #[command(flatten)]
+        args: CrossvalArgs,
+    }
+
+    fn args(extra: &[&str]) -> CrossvalArgs {
+        let base = ["x", "--data", "d", "--out", "o"];
+        Line::try_parse_from(base.iter().chain(extra).copied())
+            .unwrap()
+            .args
+    }
+
+    #[test]
+    fn the_default_methods_are_the_measured_recipe_and_its_baselines() {
+        let baselines = ",uniform,class-prior,log-linear";
+        assert_eq!(
+            args(&[]).models(),
+            format!("semapp2/poisson+log-linear{baselines}")
+        );
+        assert_eq!(
+            args(&["--target", "speed"]).models(),
+            format!("semapp2/mae+log-linear{baselines}")
+        );
+        assert_eq!(args(&["--models", "uniform"]).models(), "uniform");
+        // Every default method parses.
+        for target in ["occupancy", "stops", "speed"] {
+            for m in list(&args(&["--target", target]).models()) {
+                Method::parse(&m, 0.75).unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn a_preset_ablation_keeps_each_networks_objective_and_options() {
+        assert_eq!(
+            with_preset(
+                "semapp2/poisson+log-linear@tta, mae-semapp2:tiny,semapp:cnn31@ens2,log-linear",
+                "small"
+            ),
+            "semapp2:small/poisson+log-linear@tta,mae-semapp2:small,semapp:small@ens2,log-linear"
+        );
+    }
 }

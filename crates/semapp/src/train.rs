@@ -20,10 +20,13 @@ use semapp_core::train::{EpochRecord, Recipe, Selection, TrainConfig, TrainObser
 #[derive(Args)]
 #[command(
     after_help = "CPU-sized defaults (this is what `semapp train` does without --paper):\n  \
+    the network corrects the log-linear model fitted on the training maps (Poisson loss; MAE\n  \
+    for speed) and keeps the epoch with the lowest validation KL (validation loss for speed),\n  \
     24 windows per scene x 6 symmetries, 12 epochs (2 of warm-up), patience 5, batch 32,\n  \
     ViT base learning rate 1e-3 (the paper: 1e-4 over ~50x more steps).\n  \
     A tiny semapp2 on the 13 training maps of SDD takes about 20 minutes on 2 cores.\n\
-    --paper: the paper's sizes (300 windows per scene, 100 epochs, 20 of warm-up, patience 15);\n  \
+    --paper: the paper's objective and sizes (300 windows per scene, 100 epochs, 20 of warm-up,\n  \
+    patience 15);\n  \
     meant for a GPU (--device wgpu or cuda, see the README).\n\n\
     Example:\n  semapp train --data data/sdd13 --model semapp2 --preset tiny --test stanford_coupa3 --out runs/coupa3"
 )]
@@ -70,9 +73,11 @@ pub struct TrainArgs {
     /// baseline's log-intensity, fitted on the training maps; untrained, it is the baseline).
     /// For speed: "mae" (a linear head and the mean absolute error over the cells someone
     /// passed, as speed is scored; no 3 m/s cap) or "mae+class-prior" / "mae+log-linear" (a
-    /// correction to that baseline's speed).
-    #[arg(long, default_value = "paper")]
-    pub objective: Objective,
+    /// correction to that baseline's speed). Default: poisson+log-linear for occupancy, dwell and
+    /// stops, mae+log-linear for speed (the recipes that beat the class prior,
+    /// docs/results/sdd13-context); with --paper, paper.
+    #[arg(long)]
+    pub objective: Option<Objective>,
     /// With --objective poisson+log-linear (or mae+log-linear): the log-linear prior also knows where the cheapest
     /// routes between the map's border and its entrances run (route-flow features; whole-map
     /// prediction only, not --tiled).
@@ -90,7 +95,8 @@ pub struct TrainArgs {
 /// Training settings shared by `train` and `eval crossval`.
 #[derive(Args, Clone)]
 pub struct TrainingFlags {
-    /// The paper's full-size settings (for GPUs).
+    /// The paper's full-size settings (for GPUs); in `semapp train` also its objective, unless
+    /// --objective names another (in `eval crossval` a network's name says its objective).
     #[arg(long)]
     pub paper: bool,
     /// Maximum epochs (CPU default 12, --paper 100).
@@ -145,10 +151,11 @@ pub struct TrainingFlags {
     /// map to mean 1.
     #[arg(long, value_enum, default_value_t = ScaleArg::Max)]
     pub target_scale: ScaleArg,
-    /// Best epoch and early stopping by. In `eval crossval` it applies to the
-    /// Poisson-objective networks; the paper's and the MAE objective (speed) keep "loss".
-    #[arg(long, value_enum, default_value_t = SelectBy::Loss)]
-    pub select_by: SelectBy,
+    /// Best epoch and early stopping by. Default: "kl" for the Poisson objective, "loss"
+    /// otherwise. In `eval crossval` it applies to the Poisson-objective networks; the paper's
+    /// and the MAE objective (speed) keep "loss".
+    #[arg(long, value_enum)]
+    pub select_by: Option<SelectBy>,
     /// Seed of the split, crops, initialisation, shuffling and masks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -386,10 +393,15 @@ impl TrainingFlags {
         Ok(self.symmetries.0.clone())
     }
 
-    pub fn selection(&self) -> Selection {
+    /// How networks trained with `objective` pick their best epoch: as asked,
+    /// else by validation KL (the score) under the Poisson objective, by
+    /// validation loss under the others, as the paper.
+    pub fn selection(&self, objective: Objective) -> Selection {
         match self.select_by {
-            SelectBy::Loss => Selection::ValLoss,
-            SelectBy::Kl => Selection::ValKl,
+            Some(SelectBy::Loss) => Selection::ValLoss,
+            Some(SelectBy::Kl) => Selection::ValKl,
+            None if matches!(objective, Objective::Poisson { .. }) => Selection::ValKl,
+            None => Selection::ValLoss,
         }
     }
 
@@ -482,7 +494,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
     };
     let kind = args.model.kind();
     let preset = PresetArg::for_model(args.preset, kind)?;
-    if args.routes && args.objective.prior() != Some(PriorKind::LogLinear) {
+    let objective = objective_for(args.objective, args.flags.paper, &args.target)?;
+    if args.routes && objective.prior() != Some(PriorKind::LogLinear) {
         bail!(
             "--routes adds route features to the log-linear prior: use it with \
              --objective poisson+log-linear (mae+log-linear for speed)"
@@ -563,7 +576,6 @@ pub fn train(args: TrainArgs) -> Result<()> {
         None => spec,
     };
     let recipe = args.flags.recipe(kind);
-    let objective = args.objective;
     let poisson = matches!(objective, Objective::Poisson { .. });
     let target_scale = if poisson {
         TargetScale::Mean
@@ -590,7 +602,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             .display()
             .to_string(),
         objective,
-        selection: args.flags.selection(),
+        selection: args.flags.selection(objective),
         val_stride: (args.flags.crop_size / 4).max(1),
         loglinear: LogLinearConfig {
             routes: args.routes.then(RouteConfig::default),
@@ -637,6 +649,40 @@ pub fn train(args: TrainArgs) -> Result<()> {
     choose_correction(&trainer, &scenes)
 }
 
+/// The objective `semapp train` trains `targets` with: the one asked for, the
+/// paper's under `--paper`, else the recipe measured best for the kind of
+/// target (a Poisson correction to the log-linear model for distributions,
+/// an MAE correction to it for speed).
+pub(crate) fn objective_for(
+    asked: Option<Objective>,
+    paper: bool,
+    targets: &[Target],
+) -> Result<Objective> {
+    if let Some(o) = asked {
+        return Ok(o);
+    }
+    if paper {
+        return Ok(Objective::Paper);
+    }
+    let prior = Some(PriorKind::LogLinear);
+    let distributions: Vec<&str> = targets
+        .iter()
+        .filter(|t| t.is_distribution())
+        .map(|t| t.name())
+        .collect();
+    if distributions.len() == targets.len() {
+        Ok(Objective::Poisson { prior })
+    } else if distributions.is_empty() {
+        Ok(Objective::Mae { prior })
+    } else {
+        bail!(
+            "{} and speed are trained with different objectives (poisson+log-linear and \
+             mae+log-linear): train them in separate runs, or together with --objective paper",
+            distributions.join(", ")
+        )
+    }
+}
+
 /// For a run that corrects a prior and has validation maps: the weight on
 /// its correction with the lowest validation KL, saved in the run for
 /// `semapp predict --correction-weight auto`.
@@ -673,4 +719,61 @@ fn choose_correction(trainer: &Trainer, scenes: &[Scene]) -> Result<()> {
 pub(crate) fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
     img.save(path)
         .with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Line {
+        #[command(flatten)]
+        flags: TrainingFlags,
+    }
+
+    #[test]
+    fn the_default_objective_is_the_measured_recipe_for_each_kind_of_target() {
+        let ll = Some(PriorKind::LogLinear);
+        let default = |paper, targets: &[Target]| objective_for(None, paper, targets).unwrap();
+        assert_eq!(
+            default(false, &[Target::Occupancy, Target::Stops]),
+            Objective::Poisson { prior: ll }
+        );
+        assert_eq!(
+            default(false, &[Target::Speed]),
+            Objective::Mae { prior: ll }
+        );
+        assert_eq!(
+            default(true, &[Target::Occupancy, Target::Speed]),
+            Objective::Paper
+        );
+        let asked = Objective::Poisson { prior: None };
+        assert_eq!(
+            objective_for(Some(asked), true, &[Target::Occupancy]).unwrap(),
+            asked
+        );
+        let e = objective_for(None, false, &[Target::Dwell, Target::Stops, Target::Speed])
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("dwell, stops and speed"), "{e}");
+    }
+
+    #[test]
+    fn epochs_are_chosen_by_the_score_under_the_poisson_objective_unless_asked() {
+        let flags = |args: &[&str]| {
+            Line::try_parse_from(std::iter::once("x").chain(args.iter().copied()))
+                .unwrap()
+                .flags
+        };
+        let poisson = Objective::Poisson { prior: None };
+        let mae = Objective::Mae { prior: None };
+        assert_eq!(flags(&[]).selection(poisson), Selection::ValKl);
+        assert_eq!(flags(&[]).selection(Objective::Paper), Selection::ValLoss);
+        assert_eq!(flags(&[]).selection(mae), Selection::ValLoss);
+        let loss = flags(&["--select-by", "loss"]);
+        assert_eq!(loss.selection(poisson), Selection::ValLoss);
+        let kl = flags(&["--select-by", "kl"]);
+        assert_eq!(kl.selection(Objective::Paper), Selection::ValKl);
+    }
 }

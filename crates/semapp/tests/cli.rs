@@ -247,6 +247,8 @@ fn train_predict_and_crossval_on_the_example_map() {
         s(&ds),
         "--model",
         "semapp2",
+        "--objective",
+        "paper",
         "--test",
         "left",
         "--val",
@@ -369,16 +371,14 @@ fn train_predict_and_crossval_on_the_example_map() {
     }
     // A run that corrects a prior and has a validation map chooses the
     // weight on its correction there; `predict --correction-weight auto`
-    // uses it, and a run without one says why it cannot.
+    // uses it, and a run without one says why it cannot. The defaults are
+    // that recipe: a Poisson correction to the log-linear model, its best
+    // epoch by validation KL.
     let shrunk = tmp.path().join("run-shrink");
     let mut args = vec![
         "train",
         "--data",
         s(&ds),
-        "--objective",
-        "poisson+log-linear",
-        "--select-by",
-        "kl",
         "--train-scenes",
         "left",
         "--val-scenes",
@@ -390,6 +390,12 @@ fn train_predict_and_crossval_on_the_example_map() {
     let o = semapp(&args);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("lowest validation KL"), "{}", text(&o));
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shrunk.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["objective"]["type"], "poisson", "{config}");
+    assert_eq!(config["objective"]["prior"], "log-linear", "{config}");
+    assert_eq!(config["selection"], "val_kl", "{config}");
     let choice: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(shrunk.join("correction.json")).unwrap())
             .unwrap();
@@ -783,35 +789,35 @@ fn bad_training_settings_are_refused_before_any_work() {
         );
         assert!(!out.exists(), "{flag} {value}: a run directory was made");
     }
-    // A preset of the other family is refused before the dataset is read
-    // (the missing dataset would otherwise be the error).
-    let o = semapp(&[
-        "train",
-        "--data",
-        s(&data),
-        "--out",
-        s(&out),
-        "--model",
-        "semapp",
-        "--preset",
-        "tiny",
-    ]);
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("--preset tiny is a ViT preset"),
-        "{}",
-        text(&o)
-    );
-    assert!(!out.exists());
-    // Route features belong to the log-linear prior.
-    let o = semapp(&["train", "--data", s(&data), "--out", s(&out), "--routes"]);
-    assert!(!o.status.success());
-    assert!(
-        text(&o).contains("--objective poisson+log-linear"),
-        "{}",
-        text(&o)
-    );
-    assert!(!out.exists());
+    // Settings that contradict each other are refused before the dataset is
+    // read (the missing dataset would otherwise be the error): a preset of
+    // the other family, route features without the log-linear prior, and
+    // distributions with speed, whose default objectives differ, in one
+    // network without the paper's objective.
+    for (extra, says) in [
+        (
+            &["--model", "semapp", "--preset", "tiny"][..],
+            "--preset tiny is a ViT preset",
+        ),
+        (
+            &["--objective", "poisson+class-prior", "--routes"][..],
+            "--objective poisson+log-linear",
+        ),
+        (
+            &["--target", "occupancy,speed"][..],
+            "occupancy and speed are trained with different objectives",
+        ),
+    ] {
+        let mut args = vec!["train", "--data", s(&data), "--out", s(&out)];
+        args.extend(extra);
+        let o = semapp(&args);
+        assert!(
+            !o.status.success() && text(&o).contains(says),
+            "{extra:?}: {}",
+            text(&o)
+        );
+        assert!(!out.exists(), "{extra:?}: a run directory was made");
+    }
     // --device and --threads are global: before or after the subcommand.
     let o = semapp(&[
         "--device",

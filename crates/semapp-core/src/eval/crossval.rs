@@ -270,13 +270,20 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
         // The training recipes are checked per training run instead (below),
         // so that a model family can join a finished run with its own budget
         // (e.g. the CNN with fewer epochs than the ViTs).
+        // The selection of epochs binds only the Poisson networks already run.
         let old: CrossvalConfig = read_json(&cfg_path)?;
+        let selection = if selects_epochs(&old) {
+            old.selection
+        } else {
+            cfg.selection
+        };
         let expected = CrossvalConfig {
             folds: cfg.folds.clone(),
             methods: cfg.methods.clone(),
             vit_recipe: cfg.vit_recipe.clone(),
             cnn_recipe: cfg.cnn_recipe.clone(),
             cnn_dropout: cfg.cnn_dropout,
+            selection,
             ..old
         };
         if &expected != cfg {
@@ -554,10 +561,7 @@ fn network_config(
         seed: cfg.seed.wrapping_add(k),
         dataset: cfg.dataset.clone(),
         objective,
-        selection: match objective {
-            Objective::Paper | Objective::Mae { .. } => Selection::ValLoss,
-            Objective::Poisson { .. } => cfg.selection,
-        },
+        selection: selection_of(cfg, objective),
         val_stride: cfg.stride,
         loglinear: cfg.loglinear.clone(),
         init,
@@ -577,6 +581,28 @@ fn network_config(
     }
 }
 
+/// How a network trained with `objective` picks its best epoch: the paper's
+/// and the MAE objective by validation loss, the Poisson one as configured.
+fn selection_of(cfg: &CrossvalConfig, objective: Objective) -> Selection {
+    match objective {
+        Objective::Paper | Objective::Mae { .. } => Selection::ValLoss,
+        Objective::Poisson { .. } => cfg.selection,
+    }
+}
+
+/// Whether a method of `cfg` picks its best epoch by `cfg.selection`.
+fn selects_epochs(cfg: &CrossvalConfig) -> bool {
+    cfg.methods.iter().any(|m| {
+        matches!(
+            m,
+            Method::Network {
+                objective: Objective::Poisson { .. },
+                ..
+            }
+        )
+    })
+}
+
 /// Refuses to reuse a network's finished or started training run in `out`
 /// whose recipe differs from the one `cfg` gives its family.
 fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
@@ -589,11 +615,13 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
             kind,
             preset,
             members,
+            objective,
             ..
         } = m
         else {
             continue;
         };
+        let selection = selection_of(cfg, *objective);
         let dropout = match DenseNetPreset::parse(preset) {
             Some(p) if *kind == ModelKind::Semapp => Some(
                 cfg.cnn_dropout
@@ -620,6 +648,15 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
                     "{} was trained with another {family} recipe (epochs, learning rate, ...) \
                      than this command's; use the same training flags or another --out",
                     path.display()
+                )));
+            }
+            if run.selection != selection {
+                return Err(CrossvalError::Setup(format!(
+                    "{} chose its best epoch by {} (this command: by {}); use the same \
+                     --select-by or another --out",
+                    path.display(),
+                    run.selection,
+                    selection
                 )));
             }
             if let (Some(want), Arch::DenseNet(c)) = (dropout, &run.model.arch) {
