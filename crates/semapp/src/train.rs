@@ -26,8 +26,7 @@ use semapp_core::train::{EpochRecord, Recipe, Selection, TrainConfig, TrainObser
     ViT base learning rate 1e-3 (the paper: 1e-4 over ~50x more steps).\n  \
     A tiny semapp2 on the 13 training maps of SDD takes about 20 minutes on 2 cores.\n\
     --paper: the paper's objective and sizes (300 windows per scene, 100 epochs, 20 of warm-up,\n  \
-    patience 15);\n  \
-    meant for a GPU (--device wgpu or cuda, see the README).\n\n\
+    patience 15), meant for a GPU (--device wgpu or cuda, see the README).\n\n\
     Example:\n  semapp train --data data/sdd13 --model semapp2 --preset tiny --test stanford_coupa3 --out runs/coupa3"
 )]
 pub struct TrainArgs {
