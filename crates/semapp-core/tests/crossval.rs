@@ -901,6 +901,11 @@ fn the_epoch_selection_binds_only_the_poisson_networks_already_run() {
     cfg.selection = Selection::ValLoss;
     let err = run_crossval(&cfg, &scenes, poisson.path(), Device::flex(), &Quiet).unwrap_err();
     assert!(err.to_string().contains("another configuration"), "{err}");
+    assert!(
+        err.to_string()
+            .contains(r#"selection: "val_kl" there, "val_loss" here"#),
+        "{err}"
+    );
     // Joining the paper's folder, the Poisson network's run is checked too.
     cfg.methods = vec![Method::parse("semapp2/poisson+class-prior", 0.0).unwrap()];
     std::fs::create_dir_all(paper.path().join("folds/a")).unwrap();
@@ -925,4 +930,115 @@ fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
             std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
         }
     }
+}
+
+/// `blend(A,B)` is the cell-by-cell mean of A's and B's predictions on each
+/// test map, so (KL being convex in the prediction) it scores at most their
+/// mean KL; it runs after its parts, and refuses to mix what it cannot read.
+#[test]
+fn a_blend_is_the_mean_of_its_parts_predictions() {
+    let blend = Method::parse("blend(class-prior, log-linear)", 0.0).unwrap();
+    assert_eq!(blend.label(), "blend-class-prior-and-log-linear");
+    let mut cfg = config();
+    cfg.methods = vec![Method::ClassPrior, Method::LogLinear, blend.clone()];
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let report = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
+    let kl = |test: &str, method: &str| {
+        let r = report
+            .per_map
+            .iter()
+            .find(|r| r.test == test && r.method == method);
+        r.unwrap().metrics.get("kl").unwrap()
+    };
+    let mut differ = false;
+    for test in &cfg.folds {
+        let read = |label: &str| read_prediction(tmp.path(), test, label).unwrap();
+        let (cp, ll, mixed) = (
+            read("class-prior"),
+            read("log-linear"),
+            read(&blend.label()),
+        );
+        for ((a, b), m) in cp.data().iter().zip(ll.data()).zip(mixed.data()) {
+            assert!(
+                (m - 0.5 * (a + b)).abs() <= 1e-6 * (a + b).max(1e-9),
+                "{test}"
+            );
+            differ |= (a - b).abs() > 1e-6 * (a + b);
+        }
+        let parts_mean = 0.5 * (kl(test, "class-prior") + kl(test, "log-linear"));
+        assert!(kl(test, &blend.label()) <= parts_mean + 1e-6, "{test}");
+    }
+    assert!(
+        differ,
+        "the two parts predict the same: the test shows nothing"
+    );
+
+    // A part's result kept without its prediction: the blend says so.
+    std::fs::remove_file(tmp.path().join("folds/a/class-prior.npy")).unwrap();
+    std::fs::remove_file(tmp.path().join(format!("folds/a/{}.json", blend.label()))).unwrap();
+    let err = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap_err();
+    assert!(err.to_string().contains("fresh --out"), "{err}");
+
+    // Its parts must run before it.
+    cfg.methods = vec![blend, Method::ClassPrior, Method::LogLinear];
+    let other = tempfile::tempdir().unwrap();
+    let err = run_crossval(&cfg, &scenes, other.path(), Device::flex(), &Quiet).unwrap_err();
+    assert!(err.to_string().contains("before the blend"), "{err}");
+}
+
+#[test]
+fn blends_that_do_not_parse_say_why() {
+    for (spec, why) in [
+        ("blend(class-prior)", "at least two"),
+        ("blend(class-prior,log-linear", "parentheses"),
+        ("blend(class-prior,blend(uniform,log-linear))", "not blends"),
+        ("blend(log-linear,log-linear)", "twice"),
+        ("blend(log-linear,semapp3)", "semapp3"),
+    ] {
+        let err = Method::parse(spec, 0.0).unwrap_err().to_string();
+        assert!(err.contains(why), "{spec}: {err}");
+    }
+    let parts = semapp_core::eval::crossval::split_methods(
+        " uniform, blend(semapp2/poisson+log-linear@tta, semapp:cnn31) ,log-linear,",
+    );
+    assert_eq!(
+        parts,
+        [
+            "uniform",
+            "blend(semapp2/poisson+log-linear@tta, semapp:cnn31)",
+            "log-linear"
+        ]
+    );
+    let blend = Method::parse(&parts[1], 0.0).unwrap();
+    let Method::Blend { parts: inner } = &blend else {
+        panic!("{blend:?}")
+    };
+    assert_eq!(inner.len(), 2);
+    assert!(blend
+        .label()
+        .starts_with("blend-semapp2-tiny-poisson-ll-tta-and-semapp-"));
+}
+
+/// A folder run on a dataset at another path (or with other flags) is
+/// refused with the fields that differ, not only "another configuration".
+#[test]
+fn a_refused_resume_names_what_differs() {
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let mut cfg = config();
+    cfg.methods = vec![Method::Uniform, Method::ClassPrior];
+    cfg.dataset = "/old/data/sdd5".into();
+    let tmp = tempfile::tempdir().unwrap();
+    run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
+    cfg.dataset = "data/sdd5".into();
+    cfg.stride += 8;
+    let err = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(r#"dataset: "/old/data/sdd5" there, "data/sdd5" here"#),
+        "{err}"
+    );
+    assert!(err.contains("stride: 8 there, 16 here"), "{err}");
+    assert!(!err.contains("seed"), "only the differing fields: {err}");
 }

@@ -100,7 +100,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     );
     let report_dir = args.out.join("crossval");
     println!(
-        "2/3 cross-validate semapp2 (tiny ViT), semapp (CNN-31), uniform, class prior and log-linear on {} test maps",
+        "2/3 cross-validate semapp2 (tiny ViT), semapp (CNN-31), their blend, uniform, class prior and log-linear on {} test maps",
         plan.folds.split(',').count()
     );
     let data = dataset.display().to_string();
@@ -112,7 +112,8 @@ pub fn run(args: DemoArgs) -> Result<()> {
         "--out",
         &out,
         "--models",
-        "semapp2/poisson+log-linear,semapp/poisson+log-linear,uniform,class-prior,log-linear",
+        "semapp2/poisson+log-linear,semapp/poisson+log-linear,\
+         blend(semapp2/poisson+log-linear,semapp/poisson+log-linear),uniform,class-prior,log-linear",
         "--folds",
         plan.folds,
         "--val",

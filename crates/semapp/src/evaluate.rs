@@ -10,8 +10,8 @@ use crate::train::{list, BarObserver};
 use semapp_core::baselines::{LogLinearConfig, RouteConfig};
 use semapp_core::dataset::{list_scenes, Scene, Target};
 use semapp_core::eval::crossval::{
-    merge_report, run_crossval, run_fold, CrossvalConfig, CrossvalObserver, GroundDistanceName,
-    GroupBy, Method,
+    merge_report, run_crossval, run_fold, split_methods, CrossvalConfig, CrossvalObserver,
+    GroundDistanceName, GroupBy, Method,
 };
 use semapp_core::eval::report::{summary_table_header, MapResult};
 use semapp_core::models::ModelKind;
@@ -66,6 +66,9 @@ pub struct AblationArgs {
     network's distribution mixed with its prior's, the prior's share, of 0-0.5, chosen the same way), @xfit (each\n\
     training map against its prior refitted without it, or without its place under --group-by scene), e.g.\n\
     semapp2/poisson+log-linear@ens3@tta. Variants share training runs: adding @tta to a finished run only predicts.\n\
+    'blend(A,B,...)' (quoted for the shell) is the equal-weight mixture of the methods inside, their\n\
+    distributions averaged, e.g. 'blend(semapp2/poisson+log-linear,semapp/poisson+log-linear)': an ensemble\n\
+    across families that trains nothing of its own (its parts run first, and are reported beside it).\n\
     Every report has an information-gain column: KL(class prior) - KL(method).\n\
     CPU-sized defaults as `semapp train` (12 epochs, 24 windows per map); --paper for the paper's sizes.\n\
     A killed run resumes from its finished (fold, method) pairs when started again with the same arguments.\n\n\
@@ -160,10 +163,14 @@ impl CrossvalArgs {
 /// Every network of a `--models` list with its preset replaced by `preset`
 /// (`semapp2:tiny/poisson+log-linear@tta` -> `semapp2:small/poisson+log-linear@tta`).
 fn with_preset(models: &str, preset: &str) -> String {
-    list(models)
+    split_methods(models)
         .iter()
         .map(|m| match m.as_str() {
             "uniform" | "class-prior" | "log-linear" => m.clone(),
+            blend if blend.starts_with("blend(") => {
+                let inner = blend.trim_start_matches("blend(").trim_end_matches(')');
+                format!("blend({})", with_preset(inner, preset))
+            }
             net => {
                 let (head, tail) = net.split_at(net.find(['/', '@']).unwrap_or(net.len()));
                 let kind = head.split(':').next().unwrap_or(head);
@@ -292,6 +299,26 @@ fn ablation(a: &AblationArgs) -> Result<()> {
     Ok(())
 }
 
+/// `methods` with every part of a blend that is not listed before it
+/// inserted just before it: the blend mixes their predictions, and the
+/// report shows each part beside the blend.
+fn with_blend_parts(methods: Vec<Method>) -> Vec<Method> {
+    let mut out: Vec<Method> = Vec::new();
+    for m in &methods {
+        if let Method::Blend { parts } = m {
+            for p in parts {
+                if !out.contains(p) {
+                    out.push(p.clone());
+                }
+            }
+        }
+        if !out.contains(m) {
+            out.push(m.clone());
+        }
+    }
+    out
+}
+
 /// Comma-separated positive radii in metres (flag `flag`).
 fn radii(spec: &str, flag: &str) -> Result<Vec<f64>> {
     list(spec)
@@ -350,10 +377,11 @@ fn crossval_setup(
         .iter()
         .map(|n| Scene::read(&a.data.join(n)))
         .collect::<std::result::Result<_, _>>()?;
-    let methods: Vec<Method> = list(&a.models())
+    let listed: Vec<Method> = split_methods(&a.models())
         .iter()
         .map(|m| Method::parse(m, a.flags.mask_ratio))
         .collect::<std::result::Result<_, _>>()?;
+    let methods = with_blend_parts(listed);
     if methods.is_empty() {
         bail!("--models lists no method");
     }
@@ -447,7 +475,7 @@ mod tests {
         assert_eq!(args(&["--models", "uniform"]).models(), "uniform");
         // Every default method parses.
         for target in ["occupancy", "stops", "speed"] {
-            for m in list(&args(&["--target", target]).models()) {
+            for m in split_methods(&args(&["--target", target]).models()) {
                 Method::parse(&m, 0.75).unwrap();
             }
         }
@@ -461,6 +489,42 @@ mod tests {
                 "small"
             ),
             "semapp2:small/poisson+log-linear@tta,mae-semapp2:small,semapp:small@ens2,log-linear"
+        );
+        assert_eq!(
+            with_preset("blend(semapp2/poisson+log-linear,semapp),uniform", "small"),
+            "blend(semapp2:small/poisson+log-linear,semapp:small),uniform"
+        );
+    }
+
+    #[test]
+    fn a_blend_brings_the_parts_it_mixes_before_it() {
+        let parse = |list: &str| -> Vec<String> {
+            let methods = split_methods(list)
+                .iter()
+                .map(|m| Method::parse(m, 0.75).unwrap())
+                .collect();
+            with_blend_parts(methods)
+                .iter()
+                .map(Method::label)
+                .collect()
+        };
+        assert_eq!(
+            parse("uniform,blend(class-prior,log-linear)"),
+            [
+                "uniform",
+                "class-prior",
+                "log-linear",
+                "blend-class-prior-and-log-linear"
+            ]
+        );
+        // A part listed already, before or after the blend, is not listed twice.
+        assert_eq!(
+            parse("log-linear,blend(class-prior,log-linear),class-prior"),
+            [
+                "log-linear",
+                "class-prior",
+                "blend-class-prior-and-log-linear"
+            ]
         );
     }
 }

@@ -69,6 +69,13 @@ pub enum Method {
     ClassPrior,
     /// The log-linear model of multi-scale class context (least-absolute-deviations regression for speed).
     LogLinear,
+    /// The equal-weight mixture of other methods of the same
+    /// cross-validation (`blend(A,B,...)`): their predicted distributions
+    /// (or speeds) averaged cell by cell, read from their predictions on
+    /// the same test map, so it trains nothing. Across families (semapp2
+    /// with CNN-31) it is the ensemble that `@ensN` is across seeds; its KL
+    /// is at most the mean of its parts' KLs.
+    Blend { parts: Vec<Method> },
 }
 
 fn one() -> usize {
@@ -91,7 +98,12 @@ impl Method {
     /// the validation maps; objectives with a prior only), `@xfit` (each
     /// training map against its prior refitted without it, or without its
     /// place under `--group-by scene`; objectives with a prior only).
+    /// `blend(A,B,...)` is the equal-weight mixture of the methods A, B,
+    /// ... (at least two, no blend among them).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
+        if let Some(inner) = spec.strip_prefix("blend(") {
+            return Self::parse_blend(spec, inner, mask_ratio);
+        }
         let mut parts = spec.split('@');
         let spec = parts.next().unwrap_or_default();
         let mut stitching = Stitching::default();
@@ -180,6 +192,37 @@ impl Method {
         }
     }
 
+    fn parse_blend(spec: &str, inner: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
+        let Some(inner) = inner.strip_suffix(')') else {
+            return Err(ParseMethodError(format!(
+                "\"{spec}\": a blend is blend(A,B,...), its methods inside one pair of parentheses"
+            )));
+        };
+        let mut parts: Vec<Method> = Vec::new();
+        for part in inner.split(',').map(str::trim) {
+            if part.starts_with("blend(") || part.contains(['(', ')']) {
+                return Err(ParseMethodError(format!(
+                    "\"{spec}\": a blend's parts are methods, not blends: list every method in one blend"
+                )));
+            }
+            let method = Self::parse(part, mask_ratio)
+                .map_err(|e| ParseMethodError(format!("in \"{spec}\": {e}")))?;
+            if parts.contains(&method) {
+                return Err(ParseMethodError(format!(
+                    "\"{spec}\": {part} is listed twice (the blend's weights are equal)"
+                )));
+            }
+            parts.push(method);
+        }
+        if parts.len() < 2 {
+            return Err(ParseMethodError(format!(
+                "\"{spec}\": a blend mixes at least two methods, e.g. \
+                 blend(semapp2/poisson+log-linear,semapp/poisson+log-linear)"
+            )));
+        }
+        Ok(Method::Blend { parts })
+    }
+
     /// The name of the training run behind member `k` of this method: the
     /// single network's run for seed offset 0, `...-seedN` for offset N, so
     /// every stitching, ensemble and seed variant reuses the finished runs
@@ -215,6 +258,14 @@ impl Method {
             Method::Uniform => "uniform".into(),
             Method::ClassPrior => "class-prior".into(),
             Method::LogLinear => "log-linear".into(),
+            Method::Blend { parts } => format!(
+                "blend-{}",
+                parts
+                    .iter()
+                    .map(Method::label)
+                    .collect::<Vec<_>>()
+                    .join("-and-")
+            ),
             Method::Network {
                 kind,
                 preset,
@@ -255,6 +306,31 @@ impl Method {
             }
         }
     }
+}
+
+/// A comma-separated list of methods split into their names, the commas
+/// inside a `blend(...)` kept (`"a,blend(b,c)"` -> `["a", "blend(b,c)"]`).
+pub fn split_methods(list: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut depth = 0usize;
+    let mut current = String::new();
+    for c in list.chars() {
+        match c {
+            '(' => depth += 1,
+            ')' => depth = depth.saturating_sub(1),
+            ',' if depth == 0 => {
+                out.push(std::mem::take(&mut current));
+                continue;
+            }
+            _ => {}
+        }
+        current.push(c);
+    }
+    out.push(current);
+    out.into_iter()
+        .map(|s| s.trim().to_owned())
+        .filter(|s| !s.is_empty())
+        .collect()
 }
 
 /// `-init-<run>` for a network started from a run's weights (the run

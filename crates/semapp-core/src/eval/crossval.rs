@@ -27,7 +27,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 pub use super::config::{
-    scene_of, CrossvalConfig, GroundDistanceName, GroupBy, Method, ParseMethodError,
+    scene_of, split_methods, CrossvalConfig, GroundDistanceName, GroupBy, Method, ParseMethodError,
 };
 use super::report::{CrossvalReport, MapResult, MetricRow};
 use crate::baselines::{
@@ -246,6 +246,23 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
             )));
         }
     }
+    // A blend reads its parts' predictions on the same map: they must be
+    // methods of this run, computed before it in the fold.
+    for (i, m) in cfg.methods.iter().enumerate() {
+        let Method::Blend { parts } = m else {
+            continue;
+        };
+        for part in parts {
+            if !cfg.methods[..i].contains(part) {
+                return Err(CrossvalError::Setup(format!(
+                    "{}: its part {} is not among the methods listed before it; list it \
+                     before the blend",
+                    m.label(),
+                    part.label()
+                )));
+            }
+        }
+    }
     let trains_networks = cfg
         .methods
         .iter()
@@ -288,8 +305,10 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
         };
         if &expected != cfg {
             return Err(CrossvalError::Setup(format!(
-                "{} holds a cross-validation with another configuration; use another --out",
-                out.display()
+                "{} holds a cross-validation with another configuration ({}); use the same \
+                 flags and --data path, or another --out",
+                out.display(),
+                config_differences(&expected, cfg)
             )));
         }
     }
@@ -307,6 +326,32 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The fields of `crossval.json` in which `old` and `new` differ, each
+/// with both values (shortened), for the refusal to mix them.
+fn config_differences(old: &CrossvalConfig, new: &CrossvalConfig) -> String {
+    let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) =
+        (serde_json::to_value(old), serde_json::to_value(new))
+    else {
+        return "unreadable".into();
+    };
+    let short = |v: Option<&serde_json::Value>| {
+        let s = v.map_or_else(|| "none".to_string(), |v| v.to_string());
+        if s.chars().count() > 80 {
+            s.chars().take(77).collect::<String>() + "..."
+        } else {
+            s
+        }
+    };
+    let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    keys.into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| format!("{k}: {} there, {} here", short(a.get(k)), short(b.get(k))))
+        .collect::<Vec<_>>()
+        .join("; ")
 }
 
 /// One fold: every method on test map `cfg.folds[fi]`, resuming from the
@@ -396,6 +441,7 @@ fn run_fold_at(
                 let refs: Vec<&Scene> = train.iter().filter_map(|n| find(n)).collect();
                 LogLinear::fit(&refs, cfg.target, &cfg.loglinear)?.predict(test)?
             }
+            Method::Blend { parts } => blend(out, test_name, parts)?,
             Method::Network {
                 kind,
                 preset,
@@ -672,6 +718,44 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The cell-by-cell mean of the predictions of `parts` on `test`, as the
+/// fold has written them.
+fn blend(out: &Path, test: &str, parts: &[Method]) -> Result<Grid> {
+    let mut mean: Option<Grid> = None;
+    for part in parts {
+        let label = part.label();
+        let g = read_prediction(out, test, &label).map_err(|e| {
+            CrossvalError::Setup(format!(
+                "the blend needs {label}'s prediction on {test}, which cannot be read ({e}); \
+                 its result was kept without its prediction: run the blend in a fresh --out"
+            ))
+        })?;
+        mean = Some(match mean {
+            None => g,
+            Some(mut m) => {
+                if (m.width(), m.height()) != (g.width(), g.height()) {
+                    return Err(CrossvalError::Setup(format!(
+                        "the blend's parts predict {test} at different sizes ({}x{} and {}x{} \
+                         for {label})",
+                        m.width(),
+                        m.height(),
+                        g.width(),
+                        g.height()
+                    )));
+                }
+                for (a, b) in m.data_mut().iter_mut().zip(g.data()) {
+                    *a += b;
+                }
+                m
+            }
+        });
+    }
+    let mut g = mean.ok_or_else(|| CrossvalError::Setup("a blend of no method".into()))?;
+    let n = parts.len() as f32;
+    g.data_mut().iter_mut().for_each(|v| *v /= n);
+    Ok(g)
 }
 
 /// Reads a finished method's prediction back (for figures and re-scoring).
