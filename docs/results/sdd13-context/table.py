@@ -9,6 +9,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --shrink map|scene
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --variants FOLDER [VARIANT ...]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --against FOLDER OTHER [VARIANT ...]
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --blend FOLDER
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
@@ -46,6 +47,10 @@ With --against FOLDER OTHER [VARIANT ...]: per map, each variant and
 baseline of FOLDER beside the same method in OTHER (the same folds run
 another way, e.g. validated by place), with exact Wilcoxon p of FOLDER's
 against OTHER's.
+With --blend FOLDER: per map, every method of FOLDER but uniform (the
+networks, their blends, the baselines), and the maps each network or
+blend wins against the baselines and each blend against each of the
+others, with exact Wilcoxon p.
 Standard library only.
 """
 import json
@@ -359,8 +364,42 @@ def against(root, folder, other, only=()):
     print("| %s better on | %s" % (folder, " | ".join(row)))
 
 
+def blends(root, folder):
+    """Per map: the networks and blends of FOLDER beside its baselines;
+    each network's and blend's wins over the baselines, and each blend's
+    over every other method."""
+    rep = load(root / folder)
+    kl = {}
+    for r in rep["per_map"]:
+        kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    maps = sorted(kl)
+    cols = [s["method"] for s in rep["summary"] if s["method"] != "uniform"]
+    cols = [m for m in cols if all(m in kl[t] for t in maps)]
+    baselines = ("class-prior", "log-linear")
+    print("| map | %s |" % " | ".join(cols))
+    print("| --- |" + " --- |" * len(cols))
+    for t in maps:
+        print("| %s | %s |" % (t.replace("stanford_", ""), " | ".join("%.3f" % kl[t][m] for m in cols)))
+    mean = lambda xs: sum(xs) / len(xs)
+    print("| mean | %s |" % " | ".join("%.3f" % mean([kl[t][m] for t in maps]) for m in cols))
+    for a in cols:
+        if a in baselines:
+            continue
+        row = []
+        for b in cols:
+            if b == a or (not a.startswith("blend-") and b not in baselines):
+                row.append("")
+                continue
+            d = [diff(kl[t][b], kl[t][a]) for t in maps]
+            row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
+        print("| %s better on | %s |" % (a, " | ".join(row)))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--blend" in sys.argv:
+        blends(root, sys.argv[sys.argv.index("--blend") + 1])
+        return
     if "--against" in sys.argv:
         rest = sys.argv[sys.argv.index("--against") + 1:]
         against(root, rest[0], rest[1], rest[2:])
