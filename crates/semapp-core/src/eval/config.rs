@@ -200,7 +200,7 @@ impl Method {
         };
         let mut parts: Vec<Method> = Vec::new();
         for part in inner.split(',').map(str::trim) {
-            if part.starts_with("blend(") || part.contains(['(', ')']) {
+            if part.contains(['(', ')']) {
                 return Err(ParseMethodError(format!(
                     "\"{spec}\": a blend's parts are methods, not blends: list every method in one blend"
                 )));

@@ -518,15 +518,7 @@ fn run_fold_at(
                         .unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height));
                     // Members' distributions (or speeds) are averaged:
                     // the mixture's KL is at most the members' mean KL.
-                    mean = Some(match mean {
-                        None => g,
-                        Some(mut m) => {
-                            for (a, b) in m.data_mut().iter_mut().zip(g.data()) {
-                                *a += b;
-                            }
-                            m
-                        }
-                    });
+                    mean = Some(add_grid(mean, g));
                 }
                 let mut g = mean.unwrap_or_else(|| Grid::zeros(test.meta.width, test.meta.height));
                 let n = (*members).max(1) as f32;
@@ -732,30 +724,38 @@ fn blend(out: &Path, test: &str, parts: &[Method]) -> Result<Grid> {
                  its result was kept without its prediction: run the blend in a fresh --out"
             ))
         })?;
-        mean = Some(match mean {
-            None => g,
-            Some(mut m) => {
-                if (m.width(), m.height()) != (g.width(), g.height()) {
-                    return Err(CrossvalError::Setup(format!(
-                        "the blend's parts predict {test} at different sizes ({}x{} and {}x{} \
-                         for {label})",
-                        m.width(),
-                        m.height(),
-                        g.width(),
-                        g.height()
-                    )));
-                }
-                for (a, b) in m.data_mut().iter_mut().zip(g.data()) {
-                    *a += b;
-                }
-                m
+        if let Some(m) = &mean {
+            if (m.width(), m.height()) != (g.width(), g.height()) {
+                return Err(CrossvalError::Setup(format!(
+                    "the blend's parts predict {test} at different sizes ({}x{} and {}x{} \
+                     for {label})",
+                    m.width(),
+                    m.height(),
+                    g.width(),
+                    g.height()
+                )));
             }
-        });
+        }
+        mean = Some(add_grid(mean, g));
     }
     let mut g = mean.ok_or_else(|| CrossvalError::Setup("a blend of no method".into()))?;
     let n = parts.len() as f32;
     g.data_mut().iter_mut().for_each(|v| *v /= n);
     Ok(g)
+}
+
+/// `sum + g` cell by cell (`g` itself for the first term): the running
+/// sum behind an ensemble's and a blend's mean prediction on one map.
+fn add_grid(sum: Option<Grid>, g: Grid) -> Grid {
+    match sum {
+        None => g,
+        Some(mut m) => {
+            for (a, b) in m.data_mut().iter_mut().zip(g.data()) {
+                *a += b;
+            }
+            m
+        }
+    }
 }
 
 /// Reads a finished method's prediction back (for figures and re-scoring).
