@@ -352,15 +352,7 @@ fn test_map_ground_truth_never_reaches_a_prediction() {
     ];
     let mut altered = scenes.clone();
     // Everyone walks on the terrain of "a" instead.
-    let occ = altered[0].occupancy.as_mut().unwrap();
-    for (v, &pave) in occ
-        .data_mut()
-        .iter_mut()
-        .zip(scenes[0].semantics.channel(0))
-    {
-        *v = if pave > 0.5 { 0.0 } else { 1.0 };
-    }
-    occ.normalize_sum();
+    off_the_paths(altered[0].occupancy.as_mut().unwrap(), &scenes[0]);
     let tmp = tempfile::tempdir().unwrap();
     let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
     let r1 = run_crossval(&cfg, &scenes, &one, Device::flex(), &Quiet).unwrap();
@@ -404,6 +396,15 @@ fn test_map_ground_truth_never_reaches_a_prediction() {
         // The scores did see the change (the test is not vacuous).
         assert!((kl(&r1) - kl(&r2)).abs() > 1e-3, "{label}");
     }
+}
+
+/// Moves a ground-truth distribution of `scene` off its paths: spread
+/// evenly over the terrain instead.
+fn off_the_paths(g: &mut semapp_core::grid::Grid, scene: &semapp_core::dataset::Scene) {
+    for (v, &pave) in g.data_mut().iter_mut().zip(scene.semantics.channel(0)) {
+        *v = if pave > 0.5 { 0.0 } else { 1.0 };
+    }
+    g.normalize_sum();
 }
 
 /// Six maps of three places: p (three views), q (two) and r (one).
@@ -1041,4 +1042,112 @@ fn a_refused_resume_names_what_differs() {
     );
     assert!(err.contains("stride: 8 there, 16 here"), "{err}");
     assert!(!err.contains("seed"), "only the differing fields: {err}");
+}
+
+/// Stripes whose stops lie only where a vertical path crosses a horizontal one.
+fn with_stops(name: &str, offset: usize) -> semapp_core::dataset::Scene {
+    let mut s = stripes(name, offset);
+    let (w, h) = (s.meta.width, s.meta.height);
+    let mut stops = semapp_core::grid::Grid::zeros(w, h);
+    for r in 0..h {
+        for c in 0..w {
+            if (c + offset) % 10 < 3 && (r + offset) % 12 < 2 {
+                stops.set(c, r, 1.0);
+            }
+        }
+    }
+    stops.normalize_sum();
+    s.stops = Some(stops);
+    s
+}
+
+#[test]
+fn a_network_that_also_learns_stops_is_scored_on_its_target() {
+    use semapp_core::predict::Predictor;
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let joint = Method::parse("semapp2/poisson+log-linear@also=stops", 0.0).unwrap();
+    assert_eq!(joint.label(), "semapp2-tiny-poisson-ll-also-stops");
+    assert_eq!(
+        joint.run_label(1),
+        "semapp2-tiny-poisson-ll-also-stops-seed1"
+    );
+    let mut cfg = config();
+    cfg.methods = vec![Method::LogLinear, joint.clone()];
+    cfg.folds = vec!["a".into()];
+    cfg.vit_recipe.epochs = 1;
+    let scenes: Vec<_> = [("a", 0), ("b", 3), ("c", 6), ("d", 8)]
+        .into_iter()
+        .map(|(n, o)| with_stops(n, o))
+        .collect();
+    // The test map's stops move off its paths: nothing of them may reach
+    // its prediction (the other heads' truth of a test map is no input).
+    let mut altered = scenes.clone();
+    off_the_paths(altered[0].stops.as_mut().unwrap(), &scenes[0]);
+    let tmp = tempfile::tempdir().unwrap();
+    let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
+    run_crossval(&cfg, &scenes, &one, Device::flex(), &Quiet).unwrap();
+    run_crossval(&cfg, &altered, &two, Device::flex(), &Quiet).unwrap();
+    let saved = read_prediction(&one, "a", &joint.label()).unwrap();
+    assert_eq!(
+        saved.data(),
+        read_prediction(&two, "a", &joint.label()).unwrap().data()
+    );
+
+    // One network with a head per target, the scored target's first; the
+    // score is that head's map, not the stops head's.
+    let run_dir = one.join("folds/a").join(joint.run_label(0));
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        run["model"]["targets"],
+        serde_json::json!(["occupancy", "stops"])
+    );
+    let predictor = Predictor::load(&run_dir, false, Device::flex()).unwrap();
+    let windows = predictor.scene_windows(&scenes[0], cfg.stride).unwrap();
+    let (heads, _) = predictor.predict_scene(&scenes[0], &windows, 32).unwrap();
+    assert_eq!(heads.len(), 2);
+    assert_eq!(heads[0].data(), saved.data());
+    let apart: f32 = heads[0]
+        .data()
+        .iter()
+        .zip(heads[1].data())
+        .map(|(a, b)| (a - b).abs())
+        .sum();
+    assert!(apart > 0.1, "the two heads predict the same map ({apart})");
+}
+
+#[test]
+fn networks_asked_to_learn_more_targets_say_what_is_wrong() {
+    let err = |spec: &str| Method::parse(spec, 0.0).unwrap_err().to_string();
+    assert!(err("semapp2/poisson+log-linear@also=stop").contains("unknown target"));
+    assert!(err("semapp2/poisson@also=stops+stops").contains("twice"));
+    assert!(err("class-prior@also=stops").contains("not a network"));
+
+    let scenes: Vec<_> = [("a", 0), ("b", 3), ("c", 6)]
+        .into_iter()
+        .map(|(n, o)| with_stops(n, o))
+        .collect();
+    let refused = |spec: &str, scenes: &[semapp_core::dataset::Scene]| {
+        let mut cfg = config();
+        cfg.methods = vec![Method::parse(spec, 0.0).unwrap()];
+        let tmp = tempfile::tempdir().unwrap();
+        let e = run_crossval(&cfg, scenes, tmp.path(), Device::flex(), &Quiet).unwrap_err();
+        // Refused before anything is written.
+        assert!(!tmp.path().join("crossval.json").exists(), "{spec}");
+        e.to_string()
+    };
+    let e = refused("semapp2/poisson+log-linear@also=occupancy", &scenes);
+    assert!(e.contains("the target it is scored on"), "{e}");
+    let e = refused("semapp2/poisson+log-linear@also=speed", &scenes);
+    assert!(e.contains("does not model speed"), "{e}");
+    let e = refused("semapp2/poisson+log-linear@also=stops@mix", &scenes);
+    assert!(e.contains("without @also"), "{e}");
+    let mut lacking = scenes.clone();
+    lacking[1].stops = None;
+    let e = refused("semapp2/poisson+log-linear@also=stops", &lacking);
+    assert!(
+        e.contains("map b") && e.contains("no stops ground truth"),
+        "{e}"
+    );
 }

@@ -62,6 +62,13 @@ pub enum Method {
         /// its own training runs.
         #[serde(default, skip_serializing_if = "std::ops::Not::not")]
         cross_fit: bool,
+        /// Further targets the network learns beside the one scored
+        /// (`@also=stops`, several joined by `+`): one network with a head
+        /// per target, trained on their losses together and picking its
+        /// best epoch on all of them; only the scored target's head is
+        /// reported. Its own training runs.
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        also: Vec<Target>,
     },
     /// Uniform prior over walkable cells.
     Uniform,
@@ -97,7 +104,9 @@ impl Method {
     /// predicted distribution mixed with the prior's, its share chosen on
     /// the validation maps; objectives with a prior only), `@xfit` (each
     /// training map against its prior refitted without it, or without its
-    /// place under `--group-by scene`; objectives with a prior only).
+    /// place under `--group-by scene`; objectives with a prior only),
+    /// `@also=T[+T...]` (the network also learns targets T beside the one
+    /// scored, e.g. `@also=stops`).
     /// `blend(A,B,...)` is the equal-weight mixture of the methods A, B,
     /// ... (at least two, no blend among them).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
@@ -113,6 +122,7 @@ impl Method {
         let mut shrink = false;
         let mut prior_mix = false;
         let mut cross_fit = false;
+        let mut also: Vec<Target> = Vec::new();
         for option in parts {
             match option {
                 "tta" => stitching.symmetries = Symmetry::ALL.to_vec(),
@@ -121,6 +131,19 @@ impl Method {
                 "xfit" => cross_fit = true,
                 "taper" => stitching.taper = true,
                 o if o.starts_with("init=") && o.len() > 5 => init = Some(o[5..].to_string()),
+                o if o.starts_with("also=") => {
+                    for t in o[5..].split('+') {
+                        let t: Target = t.parse().map_err(|e| {
+                            ParseMethodError(format!("in \"@{o}\" of \"{spec}\": {e}"))
+                        })?;
+                        if also.contains(&t) {
+                            return Err(ParseMethodError(format!(
+                                "\"@{o}\" in \"{spec}\" names {t} twice"
+                            )));
+                        }
+                        also.push(t);
+                    }
+                }
                 o => match (
                     o.strip_prefix("ens").map(str::parse::<usize>),
                     o.strip_prefix("seed").map(str::parse::<usize>),
@@ -130,7 +153,8 @@ impl Method {
                     _ => {
                         return Err(ParseMethodError(format!(
                             "unknown option \"@{o}\" in \"{spec}\": use @tta, @taper, @ensN \
-                             (N >= 2 networks), @seedK, @init=RUN, @shrink, @mix or @xfit"
+                             (N >= 2 networks), @seedK, @init=RUN, @shrink, @mix, @xfit or \
+                             @also=TARGET"
                         )))
                     }
                 },
@@ -149,10 +173,11 @@ impl Method {
                     || init.is_some()
                     || shrink
                     || prior_mix
-                    || cross_fit =>
+                    || cross_fit
+                    || !also.is_empty() =>
             {
                 Err(ParseMethodError(format!(
-                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init, @shrink, @mix and @xfit apply to networks only"
+                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init, @shrink, @mix, @xfit and @also apply to networks only"
                 )))
             }
             "uniform" => Ok(Method::Uniform),
@@ -187,6 +212,7 @@ impl Method {
                     shrink,
                     prior_mix,
                     cross_fit,
+                    also,
                 })
             }
         }
@@ -237,11 +263,13 @@ impl Method {
                 seed_offset,
                 init,
                 cross_fit,
+                also,
                 ..
             } => (
                 network_label(*kind, preset, *mask_ratio, *objective)
                     + &init_label(init)
-                    + if *cross_fit { "-xfit" } else { "" },
+                    + (if *cross_fit { "-xfit" } else { "" })
+                    + &also_label(also),
                 *seed_offset,
             ),
             other => (other.label(), 0),
@@ -278,12 +306,14 @@ impl Method {
                 shrink,
                 prior_mix,
                 cross_fit,
+                also,
             } => {
                 let mut label = network_label(*kind, preset, *mask_ratio, *objective);
                 label.push_str(&init_label(init));
                 if *cross_fit {
                     label.push_str("-xfit");
                 }
+                label.push_str(&also_label(also));
                 if !stitching.symmetries.is_empty() {
                     label.push_str("-tta");
                 }
@@ -361,6 +391,11 @@ fn init_label(init: &Option<String>) -> String {
         })
         .collect();
     format!("-init-{name}")
+}
+
+/// `-also-<target>...` for a network that learns further targets, else nothing.
+fn also_label(also: &[Target]) -> String {
+    also.iter().map(|t| format!("-also-{t}")).collect()
 }
 
 /// A network's name from what it is trained as (kind, preset, masking,

@@ -226,11 +226,56 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
             objective,
             shrink,
             prior_mix,
+            also,
             ..
         } = m
         else {
             continue;
         };
+        if also.contains(&cfg.target) {
+            return Err(CrossvalError::Setup(format!(
+                "{}: @also names {}, the target it is scored on; @also lists the other targets",
+                m.label(),
+                cfg.target
+            )));
+        }
+        if let Some(t) = also.iter().find(|&&t| !objective.fits(t)) {
+            return Err(CrossvalError::Setup(format!(
+                "{}: its objective does not model {t}, which @also asks it to learn (Poisson \
+                 objectives model distributions, MAE objectives speed)",
+                m.label()
+            )));
+        }
+        if !also.is_empty() && (*shrink || *prior_mix) {
+            return Err(CrossvalError::Setup(format!(
+                "{}: @shrink and @mix choose on the validation KL of every head, not of the \
+                 scored target alone; use them without @also",
+                m.label()
+            )));
+        }
+        let learnt_from: Vec<String> = if also.is_empty() {
+            Vec::new()
+        } else {
+            cfg.folds
+                .iter()
+                .flat_map(|f| {
+                    let (train, val) = fold_split(cfg, scenes, f);
+                    train.into_iter().chain(val)
+                })
+                .collect()
+        };
+        for &t in also {
+            let lacking = scenes
+                .iter()
+                .find(|s| s.target(t).is_none() && learnt_from.contains(&s.meta.name));
+            if let Some(s) = lacking {
+                return Err(CrossvalError::Setup(format!(
+                    "{}: map {} trains or validates it but has no {t} ground truth to learn",
+                    m.label(),
+                    s.meta.name
+                )));
+            }
+        }
         if !objective.fits(cfg.target) {
             return Err(CrossvalError::Setup(format!(
                 "{}: its objective does not model {} (Poisson objectives model distributions, \
@@ -454,12 +499,15 @@ fn run_fold_at(
                 shrink,
                 prior_mix,
                 cross_fit,
+                also,
             } => {
+                // The scored target's head first: its prediction is grid 0.
+                let targets = std::iter::once(cfg.target).chain(also.iter().copied());
                 let spec = ModelSpec::new(
                     *kind,
                     preset,
                     test.semantics.channels(),
-                    vec![cfg.target],
+                    targets.collect(),
                     cfg.crop_size,
                     cfg.patch,
                     *mask_ratio,
