@@ -12,8 +12,8 @@ shrink-scene/, the 3-seed ensemble without siblings from ens-scene/,
 MAE-semapp2 with the
 new recipe from its mae-map/ and mae-scene/ folders, and CNN-31 with it
 from cnn-recal-map/ and cnn-recal-scene/ where they exist) and the
-paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-map-out
-only); the benchmark table from bench/results/latest.json. Each goes between
+paper-recipe networks of docs/results/sdd13-occupancy/ (leave-one-scene-out
+from its scene/ folder); the benchmark table from bench/results/latest.json. Each goes between
 its `<!-- name:begin -->` and `<!-- name:end -->` markers. Standard library only.
 """
 import json
@@ -147,11 +147,17 @@ def results_table():
         cnn_scene = None  # a run still under way is not a row
     if cnn is not None:
         rows.append("| " + " | ".join([CNN[1]] + cell(cnn, CNN[0]) + cell(cnn_scene, CNN[0])) + " |")
+    # The paper's recipes leave-one-scene-out ran in their own folder; a
+    # run still under way is not a row.
+    paper_scene = load(PAPER / "scene/report.json")
     if paper is not None:
         for m in methods(paper):
             if m in ("uniform", "class-prior", "log-linear"):
                 continue
-            rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(paper, m) + ["not run"] * 3) + " |")
+            scene = paper_scene
+            if scene is not None and set(kl_by_map(scene, m)) != set(kl_by_map(paper, m)):
+                scene = None
+            rows.append("| " + " | ".join([NAMES.get(m, m)] + cell(paper, m) + cell(scene, m)) + " |")
     return "\n".join(rows)
 
 
