@@ -148,8 +148,18 @@ pub enum Selection {
     #[default]
     ValLoss,
     /// KL(P‖Q) of whole-map predictions of the validation maps (their
-    /// mean; distributions only): the score itself.
+    /// mean over maps and targets; distributions only): the score itself.
     ValKl,
+    /// The same for the first target alone: a network trained on several
+    /// targets keeps the epoch best at the first, the others auxiliary.
+    ValKlFirst,
+}
+
+impl Selection {
+    /// Whether it scores whole-map predictions of the validation maps.
+    pub fn by_kl(self) -> bool {
+        matches!(self, Selection::ValKl | Selection::ValKlFirst)
+    }
 }
 
 impl std::fmt::Display for Selection {
@@ -157,6 +167,7 @@ impl std::fmt::Display for Selection {
         f.write_str(match self {
             Selection::ValLoss => "validation loss",
             Selection::ValKl => "validation KL",
+            Selection::ValKlFirst => "validation KL of the first target",
         })
     }
 }
@@ -276,6 +287,17 @@ impl TrainConfig {
         if self.selection == Selection::ValKl && !all_distributions {
             return Err(TrainError::Setup(
                 "selection by validation KL needs distribution targets only".into(),
+            ));
+        }
+        if self.selection == Selection::ValKlFirst
+            && !self
+                .model
+                .targets
+                .first()
+                .is_some_and(|t| t.is_distribution())
+        {
+            return Err(TrainError::Setup(
+                "selection by the first target's validation KL needs a distribution first".into(),
             ));
         }
         Ok(())
@@ -725,10 +747,7 @@ impl Trainer {
         };
         let bs = cfg.recipe.batch_size.max(1);
         let steps = train_refs.len().div_ceil(bs);
-        if state.epochs_done == 0
-            && !priors.is_empty()
-            && cfg.selection == Selection::ValKl
-            && !val.is_empty()
+        if state.epochs_done == 0 && !priors.is_empty() && cfg.selection.by_kl() && !val.is_empty()
         {
             let kl = validation_kl(&net.valid(), cfg, &val, &val_truth, bs, &self.device)?;
             state.prior_val_kl = Some(kl);
@@ -797,16 +816,17 @@ impl Trainer {
             } else {
                 evaluate(&net.valid(), cfg, &val, &val_refs, bs, &self.device)?
             };
-            let val_kl = match cfg.selection {
-                Selection::ValKl if !val.is_empty() => Some(validation_kl(
+            let val_kl = if cfg.selection.by_kl() && !val.is_empty() {
+                Some(validation_kl(
                     &net.valid(),
                     cfg,
                     &val,
                     &val_truth,
                     bs,
                     &self.device,
-                )?),
-                _ => None,
+                )?)
+            } else {
+                None
             };
             let record = EpochRecord {
                 epoch: epoch + 1,
@@ -866,8 +886,9 @@ fn evaluate(
     Ok(total / refs.len().max(1) as f64)
 }
 
-/// Mean over validation maps and targets of KL(P‖Q) of whole-map
-/// predictions (sliding windows at `val_stride`), as the test maps are scored.
+/// Mean over validation maps and targets (the first alone under
+/// [`Selection::ValKlFirst`]) of KL(P‖Q) of whole-map predictions (sliding
+/// windows at `val_stride`), as the test maps are scored.
 fn validation_kl(
     net: &Network,
     cfg: &TrainConfig,
@@ -887,8 +908,12 @@ fn validation_kl(
         prior_mix: 0.0,
     };
     let (mut total, mut n) = (0.0, 0usize);
+    let heads = match cfg.selection {
+        Selection::ValKlFirst => 1,
+        _ => cfg.model.targets.len(),
+    };
     for (s, truth) in scenes.iter().zip(truth) {
-        let truth: Vec<(usize, &Grid)> = truth.iter().copied().enumerate().collect();
+        let truth: Vec<(usize, &Grid)> = truth.iter().copied().enumerate().take(heads).collect();
         let windows = crate::predict::scene_windows(&s.scene, cfg.crops.size, cfg.val_stride)?;
         let kl = map.candidate_kls(
             &s.scene,

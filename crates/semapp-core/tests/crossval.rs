@@ -3,7 +3,7 @@
 mod common;
 
 use burn::prelude::Device;
-use common::stripes;
+use common::{stripes, stripes_with_stops};
 use semapp_core::baselines::{LogLinearConfig, RouteConfig};
 use semapp_core::crops::{CropSampler, Symmetry};
 use semapp_core::dataset::Target;
@@ -1044,23 +1044,6 @@ fn a_refused_resume_names_what_differs() {
     assert!(!err.contains("seed"), "only the differing fields: {err}");
 }
 
-/// Stripes whose stops lie only where a vertical path crosses a horizontal one.
-fn with_stops(name: &str, offset: usize) -> semapp_core::dataset::Scene {
-    let mut s = stripes(name, offset);
-    let (w, h) = (s.meta.width, s.meta.height);
-    let mut stops = semapp_core::grid::Grid::zeros(w, h);
-    for r in 0..h {
-        for c in 0..w {
-            if (c + offset) % 10 < 3 && (r + offset) % 12 < 2 {
-                stops.set(c, r, 1.0);
-            }
-        }
-    }
-    stops.normalize_sum();
-    s.stops = Some(stops);
-    s
-}
-
 #[test]
 fn a_network_that_also_learns_stops_is_scored_on_its_target() {
     use semapp_core::predict::Predictor;
@@ -1075,9 +1058,11 @@ fn a_network_that_also_learns_stops_is_scored_on_its_target() {
     cfg.methods = vec![Method::LogLinear, joint.clone()];
     cfg.folds = vec!["a".into()];
     cfg.vit_recipe.epochs = 1;
+    // Its best epoch by the scored head alone.
+    cfg.selection = Selection::ValKlFirst;
     let scenes: Vec<_> = [("a", 0), ("b", 3), ("c", 6), ("d", 8)]
         .into_iter()
-        .map(|(n, o)| with_stops(n, o))
+        .map(|(n, o)| stripes_with_stops(n, o))
         .collect();
     // The test map's stops move off its paths: nothing of them may reach
     // its prediction (the other heads' truth of a test map is no input).
@@ -1103,6 +1088,7 @@ fn a_network_that_also_learns_stops_is_scored_on_its_target() {
         run["model"]["targets"],
         serde_json::json!(["occupancy", "stops"])
     );
+    assert_eq!(run["selection"], "val_kl_first");
     let predictor = Predictor::load(&run_dir, false, Device::flex()).unwrap();
     let windows = predictor.scene_windows(&scenes[0], cfg.stride).unwrap();
     let (heads, _) = predictor.predict_scene(&scenes[0], &windows, 32).unwrap();
@@ -1126,7 +1112,7 @@ fn networks_asked_to_learn_more_targets_say_what_is_wrong() {
 
     let scenes: Vec<_> = [("a", 0), ("b", 3), ("c", 6)]
         .into_iter()
-        .map(|(n, o)| with_stops(n, o))
+        .map(|(n, o)| stripes_with_stops(n, o))
         .collect();
     let refused = |spec: &str, scenes: &[semapp_core::dataset::Scene]| {
         let mut cfg = config();

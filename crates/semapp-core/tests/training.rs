@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::stripes;
+use common::{stripes, stripes_with_stops};
 
 use burn::prelude::Device;
 use semapp_core::baselines::{LogLinearConfig, NetworkPrior, PriorKind, PRIOR_FLOOR};
@@ -985,4 +985,52 @@ fn tiled_prediction_equals_whole_map_prediction() {
         .unwrap_err();
     assert!(err.to_string().contains("3 semantic channels"), "{err}");
     assert!(!out.exists());
+}
+
+/// With several targets the validation KL is their mean, or the first
+/// target's alone under `ValKlFirst` (the others auxiliary): checked on the
+/// untrained network, which is its priors exactly.
+#[test]
+fn validation_kl_of_several_targets_is_their_mean_or_the_first_alone() {
+    use semapp_core::metrics::{kl_divergence, PAPER_EPS};
+    let _guard = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let scenes: Vec<Scene> = [("a", 0), ("b", 3), ("c", 6)]
+        .into_iter()
+        .map(|(n, o)| stripes_with_stops(n, o))
+        .collect();
+    let val = &scenes[2];
+    for selection in [Selection::ValKl, Selection::ValKlFirst] {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("run");
+        let mut cfg = poisson_config(ModelKind::Semapp2, "tiny", Some(PriorKind::LogLinear));
+        let targets = vec![Target::Occupancy, Target::Stops];
+        cfg.model = ModelSpec::new(ModelKind::Semapp2, "tiny", 5, targets, 16, 4, 0.5).unwrap();
+        cfg.recipe.epochs = 1;
+        cfg.selection = selection;
+        let state = Trainer::create(cfg, &dir, Device::flex())
+            .unwrap()
+            .run(&scenes, &Silent)
+            .unwrap();
+        let p = Predictor::load(&dir, false, Device::flex()).unwrap();
+        let kl = |i: usize, t: Target| {
+            assert_eq!(p.priors[i].target(), t);
+            let q = p.priors[i].distribution(val).unwrap();
+            let truth = val.target(t).unwrap();
+            kl_divergence(truth.data(), q.data(), 32, 32, PAPER_EPS).unwrap()
+        };
+        let (occupancy, stops) = (kl(0, Target::Occupancy), kl(1, Target::Stops));
+        assert!((occupancy - stops).abs() > 1e-2, "{occupancy} {stops}");
+        let want = match selection {
+            Selection::ValKlFirst => occupancy,
+            _ => 0.5 * (occupancy + stops),
+        };
+        let got = state.prior_val_kl.unwrap();
+        // f32 stitching against the priors' maps: equal to about 2e-4; the
+        // mean and the first target's KL differ by more than 5e-3.
+        assert!(
+            (got - want).abs() < 1e-3 * want,
+            "{selection}: {got} against {want}"
+        );
+        assert!(state.history[0].val_kl.is_some());
+    }
 }

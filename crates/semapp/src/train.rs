@@ -176,8 +176,12 @@ pub enum ScaleArg {
 pub enum SelectBy {
     /// Validation loss on fixed windows.
     Loss,
-    /// KL of whole-map predictions of the validation maps, the score (distributions only).
+    /// KL of whole-map predictions of the validation maps, the score (distributions only; its
+    /// mean over the targets).
     Kl,
+    /// The same KL of the first target alone, the other targets auxiliary (in `eval crossval`:
+    /// of the scored target, for networks that learn more with @also).
+    KlFirst,
 }
 
 /// `--model`.
@@ -399,6 +403,7 @@ impl TrainingFlags {
         match self.select_by {
             Some(SelectBy::Loss) => Selection::ValLoss,
             Some(SelectBy::Kl) => Selection::ValKl,
+            Some(SelectBy::KlFirst) => Selection::ValKlFirst,
             None if matches!(objective, Objective::Poisson { .. }) => Selection::ValKl,
             None => Selection::ValLoss,
         }

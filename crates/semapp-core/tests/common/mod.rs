@@ -80,3 +80,20 @@ pub fn stripes(name: &str, offset: usize) -> Scene {
         reference: None,
     }
 }
+
+/// [`stripes`] with stops only where a vertical path crosses a horizontal one.
+pub fn stripes_with_stops(name: &str, offset: usize) -> Scene {
+    let mut s = stripes(name, offset);
+    let (w, h) = (s.meta.width, s.meta.height);
+    let mut stops = Grid::zeros(w, h);
+    for r in 0..h {
+        for c in 0..w {
+            if (c + offset) % 10 < 3 && (r + offset) % 12 < 2 {
+                stops.set(c, r, 1.0);
+            }
+        }
+    }
+    stops.normalize_sum();
+    s.stops = Some(stops);
+    s
+}
