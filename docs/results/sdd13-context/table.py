@@ -10,6 +10,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --variants FOLDER [VARIANT ...]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --against FOLDER OTHER [VARIANT ...]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --blend FOLDER
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --joint FOLDER [OTHER ...]
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
@@ -51,6 +52,11 @@ With --blend FOLDER: per map, every method of FOLDER but uniform (the
 networks, their blends, the baselines), and the maps each network or
 blend wins against the baselines and each blend against each of the
 others, with exact Wilcoxon p.
+With --joint FOLDER [OTHER ...]: per map, the networks of FOLDER and of
+each OTHER folder (the same folds run with other flags, e.g. another
+--select-by; refused unless their class priors agree on every map) beside
+FOLDER's baselines, and the maps each network wins against the baselines
+and against FOLDER's first network, with exact Wilcoxon p.
 Standard library only.
 """
 import json
@@ -395,8 +401,63 @@ def blends(root, folder):
         print("| %s better on | %s |" % (a, " | ".join(row)))
 
 
+def joint(root, folder, others):
+    """Per map: the networks of FOLDER and of each OTHER folder beside
+    FOLDER's baselines; each network's wins over the baselines and over
+    FOLDER's first network."""
+    baselines = ("class-prior", "log-linear")
+    kl, cols = {}, []
+    for i, f in enumerate([folder] + others):
+        rep = load(root / f)
+        here = {}
+        for r in rep["per_map"]:
+            here.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+        if i == 0:
+            kl = here
+            nets = [s["method"] for s in rep["summary"]
+                    if s["method"] not in baselines + ("uniform",)]
+            cols += [(m, m) for m in nets]
+            continue
+        if sorted(here) != sorted(kl) or any(
+                abs(here[t]["class-prior"] - kl[t]["class-prior"]) > 1e-9 for t in kl):
+            sys.exit(f"{f}: not the folds of {folder} (its class prior differs)")
+        for s in rep["summary"]:
+            m = s["method"]
+            if m in baselines + ("uniform",):
+                continue
+            name = f"{m} ({f})"
+            for t in kl:
+                kl[t][name] = here[t][m]
+            cols.append((name, name))
+    cols += [(b, b) for b in baselines]
+    maps = sorted(kl)
+    print("| map | %s |" % " | ".join(name for _, name in cols))
+    print("| --- |" + " --- |" * len(cols))
+    for t in maps:
+        print("| %s | %s |" % (t.replace("stanford_", ""),
+                               " | ".join("%.3f" % kl[t][m] for m, _ in cols)))
+    mean = lambda xs: sum(xs) / len(xs)
+    print("| mean | %s |" % " | ".join("%.3f" % mean([kl[t][m] for t in maps]) for m, _ in cols))
+    first = cols[0][0]
+    for a, name in cols:
+        if a in baselines:
+            continue
+        row = []
+        for b, _ in cols:
+            if b == a or (b not in baselines and b != first):
+                row.append("")
+                continue
+            d = [diff(kl[t][b], kl[t][a]) for t in maps]
+            row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
+        print("| %s better on | %s |" % (name, " | ".join(row)))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--joint" in sys.argv:
+        rest = sys.argv[sys.argv.index("--joint") + 1:]
+        joint(root, rest[0], rest[1:])
+        return
     if "--blend" in sys.argv:
         blends(root, sys.argv[sys.argv.index("--blend") + 1])
         return
