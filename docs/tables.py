@@ -8,7 +8,8 @@ The results table comes from the leave-one-map-out and leave-one-scene-out
 reports of docs/results/sdd13-context/ (new recipe and baselines, the same
 with route flow from routes-map/ and routes-scene/, the networks on it with
 a correction weight chosen on validation maps from shrink-map/ and
-shrink-scene/, the 3-seed ensemble without siblings from ens-scene/,
+shrink-scene/, the 3-seed ensemble without siblings from ens-scene/, the network with a stops head
+from joint-map/ and joint-scene/,
 MAE-semapp2 with the
 new recipe from its mae-map/ and mae-scene/ folders, and CNN-31 with it
 from cnn-recal-map/ and cnn-recal-scene/ where they exist) and the
@@ -37,6 +38,11 @@ NAMES = {
     "mae-semapp2-tiny-m75": "MAE-semapp2 tiny (75 % masked), the paper's loss, 5 epochs",
     "semapp-cnn31": "CNN-31, the paper's loss (BCE), 2 epochs",
 }
+
+# In joint-map/ (and joint-scene/): the network on the route-flow prior with
+# a second head learning stops, its best epoch by both heads' validation KL.
+JOINT = ("semapp2-tiny-poisson-ll-also-stops",
+         "semapp2 tiny on the route-flow prior, also learning stops (`@also=stops`), best epoch by both heads")
 
 # In cnn-recal-map/ (and cnn-recal-scene/ where it ran): CNN-31 with the new
 # recipe on the route-flow prior, its batch norms recalibrated every epoch.
@@ -135,6 +141,14 @@ def results_table():
         scene = next((r for r in (shrink_scene, ens_scene) if r is not None and m in methods(r)), None)
         if any(r is not None and m in methods(r) for r in (shrink, scene)):
             rows.append("| " + " | ".join([SHRINK[m]] + cell(shrink, m) + cell(scene, m)) + " |")
+    # In joint-map/ and joint-scene/: the same network with a stops head.
+    joint, joint_scene = (load(CONTEXT / "joint-map/report.json"),
+                          load(CONTEXT / "joint-scene/report.json"))
+    if joint is not None and joint_scene is not None and (
+            set(kl_by_map(joint_scene, JOINT[0])) != set(kl_by_map(joint, JOINT[0]))):
+        joint_scene = None  # a run still under way is not a row
+    if joint is not None:
+        rows.append("| " + " | ".join([JOINT[1]] + cell(joint, JOINT[0]) + cell(joint_scene, JOINT[0])) + " |")
     # Other networks with the new recipe, run leave-one-map-out on their own.
     mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")
     for m in methods(mae) if mae is not None else []:

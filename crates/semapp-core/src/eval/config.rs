@@ -64,9 +64,10 @@ pub enum Method {
         cross_fit: bool,
         /// Further targets the network learns beside the one scored
         /// (`@also=stops`, several joined by `+`): one network with a head
-        /// per target, trained on their losses together and picking its
-        /// best epoch on all of them; only the scored target's head is
-        /// reported. Its own training runs.
+        /// per target, trained on their losses together, its best epoch
+        /// chosen on all of them (on the scored one alone under
+        /// [`crate::train::Selection::ValKlFirst`]); only the scored
+        /// target's head is reported. Its own training runs.
         #[serde(default, skip_serializing_if = "Vec::is_empty")]
         also: Vec<Target>,
     },
