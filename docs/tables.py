@@ -107,6 +107,20 @@ def cell(report, method):
     return [f"{kl:.3f}", f"{gain:+.3f}", won]
 
 
+def both_protocols_row(rows, prefix, method):
+    """The row of `method` (label, name) from CONTEXT's `prefix`-map/ and
+    `prefix`-scene/ reports, the scene column only once that run has every
+    map the other has (a run still under way is not a row)."""
+    label, name = method
+    lomo, loso = (load(CONTEXT / f"{prefix}-map/report.json"),
+                  load(CONTEXT / f"{prefix}-scene/report.json"))
+    if lomo is not None and loso is not None and (
+            set(kl_by_map(loso, label)) != set(kl_by_map(lomo, label))):
+        loso = None
+    if lomo is not None:
+        rows.append("| " + " | ".join([name] + cell(lomo, label) + cell(loso, label)) + " |")
+
+
 def results_table():
     lomo, loso, paper = (load(CONTEXT / "map/report.json"), load(CONTEXT / "scene/report.json"),
                          load(PAPER / "report.json"))
@@ -141,26 +155,13 @@ def results_table():
         scene = next((r for r in (shrink_scene, ens_scene) if r is not None and m in methods(r)), None)
         if any(r is not None and m in methods(r) for r in (shrink, scene)):
             rows.append("| " + " | ".join([SHRINK[m]] + cell(shrink, m) + cell(scene, m)) + " |")
-    # In joint-map/ and joint-scene/: the same network with a stops head.
-    joint, joint_scene = (load(CONTEXT / "joint-map/report.json"),
-                          load(CONTEXT / "joint-scene/report.json"))
-    if joint is not None and joint_scene is not None and (
-            set(kl_by_map(joint_scene, JOINT[0])) != set(kl_by_map(joint, JOINT[0]))):
-        joint_scene = None  # a run still under way is not a row
-    if joint is not None:
-        rows.append("| " + " | ".join([JOINT[1]] + cell(joint, JOINT[0]) + cell(joint_scene, JOINT[0])) + " |")
+    both_protocols_row(rows, "joint", JOINT)
     # Other networks with the new recipe, run leave-one-map-out on their own.
     mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")
     for m in methods(mae) if mae is not None else []:
         if m in NAMES and m not in order:
             rows.append("| " + " | ".join([NAMES[m]] + cell(mae, m) + cell(mae_scene, m)) + " |")
-    cnn, cnn_scene = (load(CONTEXT / "cnn-recal-map/report.json"),
-                      load(CONTEXT / "cnn-recal-scene/report.json"))
-    if cnn is not None and cnn_scene is not None and (
-            set(kl_by_map(cnn_scene, CNN[0])) != set(kl_by_map(cnn, CNN[0]))):
-        cnn_scene = None  # a run still under way is not a row
-    if cnn is not None:
-        rows.append("| " + " | ".join([CNN[1]] + cell(cnn, CNN[0]) + cell(cnn_scene, CNN[0])) + " |")
+    both_protocols_row(rows, "cnn-recal", CNN)
     # The paper's recipes leave-one-scene-out ran in their own folder; a
     # run still under way is not a row.
     paper_scene = load(PAPER / "scene/report.json")
