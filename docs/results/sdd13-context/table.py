@@ -382,23 +382,33 @@ def blends(root, folder):
     cols = [s["method"] for s in rep["summary"] if s["method"] != "uniform"]
     cols = [m for m in cols if all(m in kl[t] for t in maps)]
     baselines = ("class-prior", "log-linear")
-    print("| map | %s |" % " | ".join(cols))
+    kl_and_wins(kl, [(m, m) for m in cols], baselines,
+                lambda a, b: a.startswith("blend-") or b in baselines)
+
+
+def kl_and_wins(kl, cols, baselines, compared):
+    """Per map the KL of every column (key, name) of `kl` (test -> key ->
+    KL) and their mean, then for each column but the baselines the maps it
+    wins against each column b with `compared(a, b)`, with exact Wilcoxon p."""
+    maps = sorted(kl)
+    print("| map | %s |" % " | ".join(name for _, name in cols))
     print("| --- |" + " --- |" * len(cols))
     for t in maps:
-        print("| %s | %s |" % (t.replace("stanford_", ""), " | ".join("%.3f" % kl[t][m] for m in cols)))
+        print("| %s | %s |" % (t.replace("stanford_", ""),
+                               " | ".join("%.3f" % kl[t][m] for m, _ in cols)))
     mean = lambda xs: sum(xs) / len(xs)
-    print("| mean | %s |" % " | ".join("%.3f" % mean([kl[t][m] for t in maps]) for m in cols))
-    for a in cols:
+    print("| mean | %s |" % " | ".join("%.3f" % mean([kl[t][m] for t in maps]) for m, _ in cols))
+    for a, name in cols:
         if a in baselines:
             continue
         row = []
-        for b in cols:
-            if b == a or (not a.startswith("blend-") and b not in baselines):
+        for b, _ in cols:
+            if b == a or not compared(a, b):
                 row.append("")
                 continue
             d = [diff(kl[t][b], kl[t][a]) for t in maps]
             row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
-        print("| %s better on | %s |" % (a, " | ".join(row)))
+        print("| %s better on | %s |" % (name, " | ".join(row)))
 
 
 def joint(root, folder, others):
@@ -430,26 +440,8 @@ def joint(root, folder, others):
                 kl[t][name] = here[t][m]
             cols.append((name, name))
     cols += [(b, b) for b in baselines]
-    maps = sorted(kl)
-    print("| map | %s |" % " | ".join(name for _, name in cols))
-    print("| --- |" + " --- |" * len(cols))
-    for t in maps:
-        print("| %s | %s |" % (t.replace("stanford_", ""),
-                               " | ".join("%.3f" % kl[t][m] for m, _ in cols)))
-    mean = lambda xs: sum(xs) / len(xs)
-    print("| mean | %s |" % " | ".join("%.3f" % mean([kl[t][m] for t in maps]) for m, _ in cols))
     first = cols[0][0]
-    for a, name in cols:
-        if a in baselines:
-            continue
-        row = []
-        for b, _ in cols:
-            if b == a or (b not in baselines and b != first):
-                row.append("")
-                continue
-            d = [diff(kl[t][b], kl[t][a]) for t in maps]
-            row.append("%d/%d (p %.3g)" % (sum(x > 0 for x in d), len(d), signed_rank_p(d)))
-        print("| %s better on | %s |" % (name, " | ".join(row)))
+    kl_and_wins(kl, cols, baselines, lambda a, b: b in baselines or b == first)
 
 
 def main():

@@ -50,7 +50,7 @@ def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent)
     lomo = json.loads((root / "report.json").read_text())
     loso = json.loads((root / "scene/report.json").read_text())
-    methods = [m for m in NAMES if m in kl_by_map(lomo, m) or kl_by_map(loso, m)]
+    methods = [m for m in NAMES if kl_by_map(lomo, m) or kl_by_map(loso, m)]
     print("| method | KL, map out | beats class prior | KL, scene out | beats class prior |")
     print("| --- | --- | --- | --- | --- |")
     for m in methods:

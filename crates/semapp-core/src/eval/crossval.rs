@@ -221,6 +221,12 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
     if cfg.folds.is_empty() || cfg.methods.is_empty() {
         return Err(CrossvalError::Setup("no fold or no method to run".into()));
     }
+    // Every fold's training and validation maps, once.
+    let splits: Vec<(Vec<String>, Vec<String>)> = cfg
+        .folds
+        .iter()
+        .map(|f| fold_split(cfg, scenes, f))
+        .collect();
     for m in &cfg.methods {
         let Method::Network {
             objective,
@@ -239,10 +245,12 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
                 cfg.target
             )));
         }
-        if let Some(t) = also.iter().find(|&&t| !objective.fits(t)) {
+        // Every head's target, the scored one's and @also's.
+        let heads = std::iter::once(cfg.target).chain(also.iter().copied());
+        if let Some(t) = heads.clone().find(|&t| !objective.fits(t)) {
             return Err(CrossvalError::Setup(format!(
-                "{}: its objective does not model {t}, which @also asks it to learn (Poisson \
-                 objectives model distributions, MAE objectives speed)",
+                "{}: its objective does not model {t} (Poisson objectives model distributions, \
+                 MAE objectives speed)",
                 m.label()
             )));
         }
@@ -253,21 +261,15 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
                 m.label()
             )));
         }
-        let learnt_from: Vec<String> = if also.is_empty() {
-            Vec::new()
-        } else {
-            cfg.folds
-                .iter()
-                .flat_map(|f| {
-                    let (train, val) = fold_split(cfg, scenes, f);
-                    train.into_iter().chain(val)
-                })
-                .collect()
-        };
         for &t in also {
+            let learns_from = |name: &String| {
+                splits
+                    .iter()
+                    .any(|(train, val)| train.contains(name) || val.contains(name))
+            };
             let lacking = scenes
                 .iter()
-                .find(|s| s.target(t).is_none() && learnt_from.contains(&s.meta.name));
+                .find(|s| s.target(t).is_none() && learns_from(&s.meta.name));
             if let Some(s) = lacking {
                 return Err(CrossvalError::Setup(format!(
                     "{}: map {} trains or validates it but has no {t} ground truth to learn",
@@ -275,14 +277,6 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
                     s.meta.name
                 )));
             }
-        }
-        if !objective.fits(cfg.target) {
-            return Err(CrossvalError::Setup(format!(
-                "{}: its objective does not model {} (Poisson objectives model distributions, \
-                 MAE objectives speed)",
-                m.label(),
-                cfg.target
-            )));
         }
         if (*shrink || *prior_mix) && !cfg.target.is_distribution() {
             return Err(CrossvalError::Setup(format!(
@@ -312,8 +306,7 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
         .methods
         .iter()
         .any(|m| matches!(m, Method::Network { .. }));
-    for test_name in &cfg.folds {
-        let (_, val) = fold_split(cfg, scenes, test_name);
+    for (test_name, (_, val)) in cfg.folds.iter().zip(&splits) {
         if trains_networks && cfg.val_count > 0 && val.is_empty() {
             return Err(CrossvalError::Setup(format!(
                 "fold {test_name}: no place of at most {} maps is left to validate on \
