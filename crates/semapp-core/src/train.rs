@@ -765,6 +765,11 @@ impl Trainer {
             state.best_val = loss;
             save_net(&net, &self.dir.join("best.bpk"))?;
         }
+        if state.epochs_done == 0 && !priors.is_empty() {
+            // Untrained, a correction to a prior is the prior itself: a run
+            // stopped before its first epoch (a refit of epoch 0) predicts it.
+            save_net(&net, &self.dir.join("last.bpk"))?;
+        }
         while state.epochs_done < cfg.recipe.epochs.min(stop_after) && !state.stopped_early {
             let epoch = state.epochs_done;
             let start = Instant::now();

@@ -1137,3 +1137,134 @@ fn networks_asked_to_learn_more_targets_say_what_is_wrong() {
         "{e}"
     );
 }
+
+/// `@refit` trains again on the training and validation maps together, for
+/// the epochs the shared first run chose on the validation maps, and
+/// predicts with that second run; its test map's ground truth reaches
+/// neither run. An epoch-0 choice (the prior) refits the prior alone.
+#[test]
+fn a_refit_network_trains_again_on_its_validation_maps_for_the_chosen_epochs() {
+    use semapp_core::baselines::{NetworkPrior, PriorKind, PRIOR_FLOOR};
+    use semapp_core::train::RunState;
+    let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let plain = Method::parse("semapp2/poisson+log-linear", 0.0).unwrap();
+    let refit = Method::parse("semapp2/poisson+log-linear@refit", 0.0).unwrap();
+    assert_eq!(refit.label(), "semapp2-tiny-poisson-ll-refit");
+    assert_eq!(refit.run_label(0), plain.run_label(0));
+    let mut cfg = config();
+    cfg.methods = vec![plain.clone(), refit.clone()];
+    cfg.folds = vec!["a".into()];
+    // By validation loss, which has no epoch-0 candidate: an epoch is chosen.
+    cfg.selection = Selection::ValLoss;
+    cfg.vit_recipe.warmup_epochs = 0.0;
+    let scenes: Vec<_> = [("a", 0), ("b", 3), ("c", 6), ("d", 8)]
+        .into_iter()
+        .map(|(n, o)| stripes(n, o))
+        .collect();
+    let mut altered = scenes.clone();
+    off_the_paths(altered[0].occupancy.as_mut().unwrap(), &scenes[0]);
+    let tmp = tempfile::tempdir().unwrap();
+    let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
+    let report = run_crossval(&cfg, &scenes, &one, Device::flex(), &Quiet).unwrap();
+    run_crossval(&cfg, &altered, &two, Device::flex(), &Quiet).unwrap();
+    let got = read_prediction(&one, "a", &refit.label()).unwrap();
+    assert_eq!(
+        got.data(),
+        read_prediction(&two, "a", &refit.label()).unwrap().data()
+    );
+    assert!((got.sum() - 1.0).abs() < 1e-4);
+
+    let fold = one.join("folds/a");
+    let mut runs: Vec<String> = std::fs::read_dir(&fold)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    runs.sort();
+    assert_eq!(
+        runs,
+        ["semapp2-tiny-poisson-ll", "semapp2-tiny-poisson-ll-refit"]
+    );
+    let read = |dir: &str, file: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(fold.join(dir).join(file)).unwrap()).unwrap()
+    };
+    let result = |m: &Method| {
+        report
+            .per_map
+            .iter()
+            .find(|r| r.method == m.label())
+            .unwrap()
+            .clone()
+    };
+    let (first, second) = (result(&plain), result(&refit));
+    let mut all = first.train.clone();
+    all.extend(first.val.iter().cloned());
+    all.sort();
+    assert_eq!(all, ["b", "c", "d"]);
+    assert_eq!(second.train, all);
+    assert_eq!(second.val, first.val);
+    let chosen = first.best_epoch.unwrap();
+    assert!(chosen >= 1);
+    assert_eq!(second.best_epoch, Some(chosen));
+    let config = read("semapp2-tiny-poisson-ll-refit", "config.json");
+    assert_eq!(config["train_scenes"], serde_json::json!(all));
+    assert_eq!(config["val_scenes"], serde_json::json!([]));
+    assert_eq!(config["recipe"]["patience"], 0);
+    assert_eq!(config["recipe"]["epochs"], cfg.vit_recipe.epochs);
+    let state: RunState =
+        serde_json::from_value(read("semapp2-tiny-poisson-ll-refit", "state.json")).unwrap();
+    assert_eq!(state.epochs_done, chosen);
+    let apart: f32 = got
+        .data()
+        .iter()
+        .zip(read_prediction(&one, "a", &plain.label()).unwrap().data())
+        .map(|(a, b)| (a - b).abs())
+        .sum();
+    assert!(apart > 1e-4, "the refit predicts what the first run does");
+
+    // At learning rate 0 no epoch beats the prior on validation KL: the
+    // refit trains no epoch and predicts the prior fitted on all three maps.
+    cfg.selection = Selection::ValKl;
+    cfg.vit_recipe.base_lr = 0.0;
+    cfg.methods = vec![refit.clone()];
+    let zero = tmp.path().join("zero");
+    let report = run_crossval(&cfg, &scenes, &zero, Device::flex(), &Quiet).unwrap();
+    assert_eq!(report.per_map[0].best_epoch, Some(0));
+    let refs: Vec<_> = scenes[1..].iter().collect();
+    let q = NetworkPrior::fit(
+        PriorKind::LogLinear,
+        &refs,
+        Target::Occupancy,
+        &cfg.loglinear,
+    )
+    .unwrap()
+    .distribution(&scenes[0])
+    .unwrap();
+    let n = q.len() as f64;
+    let got = read_prediction(&zero, "a", &refit.label()).unwrap();
+    for (g, &want) in got.data().iter().zip(q.data()) {
+        let want = (1.0 - PRIOR_FLOOR) * want as f64 + PRIOR_FLOOR / n;
+        assert!(
+            (*g as f64 - want).abs() < 1e-5 * want.max(1e-3),
+            "{g} vs {want}"
+        );
+    }
+}
+
+#[test]
+fn refits_that_cannot_be_say_why() {
+    let err = |spec: &str| Method::parse(spec, 0.0).unwrap_err().to_string();
+    assert!(err("semapp2/poisson+log-linear@refit@shrink").contains("one or the other"));
+    assert!(err("log-linear@refit").contains("not a network"));
+    let mut cfg = config();
+    cfg.methods = vec![Method::parse("semapp2/poisson+log-linear@refit", 0.0).unwrap()];
+    cfg.val_count = 0;
+    let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
+    let tmp = tempfile::tempdir().unwrap();
+    let e = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--val 0"), "{e}");
+    assert!(!tmp.path().join("crossval.json").exists());
+}

@@ -66,7 +66,9 @@ pub struct AblationArgs {
     network's distribution mixed with its prior's, the prior's share, of 0-0.5, chosen the same way), @xfit (each\n\
     training map against its prior refitted without it, or without its place under --group-by scene),\n\
     @also=TARGET[+TARGET] (one network that also learns those targets, a head each, e.g. @also=stops; only\n\
-    the --target head is scored; --select-by kl-first chooses its epoch on that head alone), e.g.\n\
+    the --target head is scored; --select-by kl-first chooses its epoch on that head alone), @refit (trained\n\
+    again on the training and validation maps together for the epochs chosen on the validation maps, its prior\n\
+    refitted on them too; compare it with baselines fitted on the same maps: a run with --val 0), e.g.\n\
     semapp2/poisson+log-linear@ens3@tta. Variants share training runs: adding @tta to a finished run only predicts.\n\
     'blend(A,B,...)' (quoted for the shell) is the equal-weight mixture of the methods inside, their\n\
     distributions averaged, e.g. 'blend(semapp2/poisson+log-linear,semapp/poisson+log-linear)': an ensemble\n\

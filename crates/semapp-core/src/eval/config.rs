@@ -70,6 +70,14 @@ pub enum Method {
         /// target's head is reported. Its own training runs.
         #[serde(default, skip_serializing_if = "Vec::is_empty")]
         also: Vec<Target>,
+        /// After choosing its best epoch on the fold's validation maps,
+        /// train again on the training and validation maps together for
+        /// that many epochs (same seed, same learning-rate schedule, its
+        /// prior refitted on them too) and predict with that (`@refit`):
+        /// the validation maps spent on choosing become training maps.
+        /// The first training is shared with the network without it.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        refit: bool,
     },
     /// Uniform prior over walkable cells.
     Uniform,
@@ -107,7 +115,8 @@ impl Method {
     /// training map against its prior refitted without it, or without its
     /// place under `--group-by scene`; objectives with a prior only),
     /// `@also=T[+T...]` (the network also learns targets T beside the one
-    /// scored, e.g. `@also=stops`).
+    /// scored, e.g. `@also=stops`), `@refit` (retrained on the training and
+    /// validation maps for the epochs chosen on the validation maps).
     /// `blend(A,B,...)` is the equal-weight mixture of the methods A, B,
     /// ... (at least two, no blend among them).
     pub fn parse(spec: &str, mask_ratio: f64) -> Result<Self, ParseMethodError> {
@@ -123,6 +132,7 @@ impl Method {
         let mut shrink = false;
         let mut prior_mix = false;
         let mut cross_fit = false;
+        let mut refit = false;
         let mut also: Vec<Target> = Vec::new();
         for option in parts {
             match option {
@@ -130,6 +140,7 @@ impl Method {
                 "shrink" => shrink = true,
                 "mix" => prior_mix = true,
                 "xfit" => cross_fit = true,
+                "refit" => refit = true,
                 "taper" => stitching.taper = true,
                 o if o.starts_with("init=") && o.len() > 5 => init = Some(o[5..].to_string()),
                 o if o.starts_with("also=") => {
@@ -154,8 +165,8 @@ impl Method {
                     _ => {
                         return Err(ParseMethodError(format!(
                             "unknown option \"@{o}\" in \"{spec}\": use @tta, @taper, @ensN \
-                             (N >= 2 networks), @seedK, @init=RUN, @shrink, @mix, @xfit or \
-                             @also=TARGET"
+                             (N >= 2 networks), @seedK, @init=RUN, @shrink, @mix, @xfit, \
+                             @also=TARGET or @refit"
                         )))
                     }
                 },
@@ -175,10 +186,11 @@ impl Method {
                     || shrink
                     || prior_mix
                     || cross_fit
+                    || refit
                     || !also.is_empty() =>
             {
                 Err(ParseMethodError(format!(
-                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init, @shrink, @mix, @xfit and @also apply to networks only"
+                    "{name} is not a network: @tta, @taper, @ensN, @seedK, @init, @shrink, @mix, @xfit, @also and @refit apply to networks only"
                 )))
             }
             "uniform" => Ok(Method::Uniform),
@@ -186,6 +198,12 @@ impl Method {
             "log-linear" => Ok(Method::LogLinear),
             other => {
                 let kind = ModelKind::parse(other).map_err(|e| ParseMethodError(e.to_string()))?;
+                if refit && (shrink || prior_mix) {
+                    return Err(ParseMethodError(format!(
+                        "@refit in \"{spec}\" trains on the validation maps that @shrink and @mix \
+                         choose on: use one or the other"
+                    )));
+                }
                 if (shrink || prior_mix || cross_fit) && objective.prior().is_none() {
                     return Err(ParseMethodError(format!(
                         "@shrink, @mix and @xfit in \"{spec}\" concern a correction to a prior: use the \
@@ -214,6 +232,7 @@ impl Method {
                     prior_mix,
                     cross_fit,
                     also,
+                    refit,
                 })
             }
         }
@@ -308,6 +327,7 @@ impl Method {
                 prior_mix,
                 cross_fit,
                 also,
+                refit,
             } => {
                 let mut label = network_label(*kind, preset, *mask_ratio, *objective);
                 label.push_str(&init_label(init));
@@ -332,6 +352,9 @@ impl Method {
                 }
                 if *prior_mix {
                     label.push_str("-mix");
+                }
+                if *refit {
+                    label.push_str("-refit");
                 }
                 label
             }

@@ -233,11 +233,18 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
             shrink,
             prior_mix,
             also,
+            refit,
             ..
         } = m
         else {
             continue;
         };
+        if *refit && splits.iter().any(|(_, val)| val.is_empty()) {
+            return Err(CrossvalError::Setup(format!(
+                "{}: @refit trains again on the validation maps for the epochs chosen on them;                  this cross-validation has none (--val 0)",
+                m.label()
+            )));
+        }
         if also.contains(&cfg.target) {
             return Err(CrossvalError::Setup(format!(
                 "{}: @also names {}, the target it is scored on; @also lists the other targets",
@@ -420,6 +427,9 @@ fn run_fold_at(
             "fold {test_name}: no training map left"
         )));
     }
+    // What a network under @refit trains on in the end.
+    let mut trained_on: Vec<String> = train.iter().chain(&val).cloned().collect();
+    trained_on.sort();
     let fold_dir = out.join("folds").join(test_name);
     std::fs::create_dir_all(&fold_dir).map_err(io(&fold_dir))?;
     let lock_path = fold_dir.join(".lock");
@@ -493,6 +503,7 @@ fn run_fold_at(
                 prior_mix,
                 cross_fit,
                 also,
+                refit,
             } => {
                 // The scored target's head first: its prediction is grid 0.
                 let targets = std::iter::once(cfg.target).chain(also.iter().copied());
@@ -518,19 +529,38 @@ fn run_fold_at(
                     let run_dir = fold_dir.join(method.run_label(k));
                     let seed = (seed_offset + k) as u64;
                     let init = init.as_deref().map(|p| initial_weights(Path::new(p)));
-                    let mut tc = network_config(cfg, &spec, *objective, &train, &val, seed, init);
-                    tc.cross_fit_prior = cross_fit.then_some(cfg.group_by);
-                    let trainer = if run_dir.join("config.json").exists() {
-                        Trainer::open(&run_dir, device.clone())?
-                    } else {
-                        Trainer::create(tc, &run_dir, device.clone())?
+                    let config = |train: &[String], val: &[String]| {
+                        let mut tc =
+                            network_config(cfg, &spec, *objective, train, val, seed, init.clone());
+                        tc.cross_fit_prior = cross_fit.then_some(cfg.group_by);
+                        tc
                     };
+                    let open_or_create = |dir: &Path, tc: TrainConfig| {
+                        if dir.join("config.json").exists() {
+                            Trainer::open(dir, device.clone())
+                        } else {
+                            Trainer::create(tc, dir, device.clone())
+                        }
+                    };
+                    let trainer = open_or_create(&run_dir, config(&train, &val))?;
                     let state = trainer.run(scenes, observer)?;
                     if k == 0 {
                         curve = state.history;
                         best_epoch = Some(state.best_epoch);
                     }
-                    let mut predictor = Predictor::load(&run_dir, false, device.clone())?
+                    let (run_dir, last) = if *refit {
+                        // The epochs chosen on the validation maps, now
+                        // trained on them too: the same schedule, stopped
+                        // there, and nothing left to stop early on.
+                        let dir = fold_dir.join(format!("{}-refit", method.run_label(k)));
+                        let mut tc = config(&trained_on, &[]);
+                        tc.recipe.patience = 0;
+                        open_or_create(&dir, tc)?.run_until(scenes, observer, state.best_epoch)?;
+                        (dir, true)
+                    } else {
+                        (run_dir, false)
+                    };
+                    let mut predictor = Predictor::load(&run_dir, last, device.clone())?
                         .with_stitching(stitching.clone());
                     if *shrink {
                         let choice = predictor.choose_correction_weight(
@@ -591,10 +621,15 @@ fn run_fold_at(
             &render_comparison(truth, &prediction, px),
             &figures.join(format!("{test_name}_{label}_vs_truth.png")),
         )?;
+        let refits = matches!(method, Method::Network { refit: true, .. });
         let r = MapResult {
             test: test_name.clone(),
             method: label,
-            train: train.clone(),
+            train: if refits {
+                trained_on.clone()
+            } else {
+                train.clone()
+            },
             val: val.clone(),
             metrics,
             seconds: start.elapsed().as_secs_f64(),

@@ -128,6 +128,7 @@ impl From<&SpeedErrors> for MetricRow {
 pub struct MapResult {
     pub test: String,
     pub method: String,
+    /// The maps it was fitted on (under `@refit`, the validation maps too).
     pub train: Vec<String>,
     pub val: Vec<String>,
     pub metrics: MetricRow,
