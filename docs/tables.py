@@ -8,8 +8,9 @@ The results table comes from the leave-one-map-out and leave-one-scene-out
 reports of docs/results/sdd13-context/ (new recipe and baselines, the same
 with route flow from routes-map/ and routes-scene/, the networks on it with
 a correction weight chosen on validation maps from shrink-map/ and
-shrink-scene/, the 3-seed ensemble without siblings from ens-scene/, the network with a stops head
-from joint-map/ and joint-scene/,
+shrink-scene/, the 3-seed ensemble without siblings from ens-scene/, the
+network retrained with its validation maps from refit-map/ and refit-scene/,
+the network with a stops head from joint-map/ and joint-scene/,
 MAE-semapp2 with the
 new recipe from its mae-map/ and mae-scene/ folders, and CNN-31 with it
 from cnn-recal-map/ and cnn-recal-scene/ where they exist) and the
@@ -43,6 +44,13 @@ NAMES = {
 # a second head learning stops, its best epoch by both heads' validation KL.
 JOINT = ("semapp2-tiny-poisson-ll-also-stops",
          "semapp2 tiny on the route-flow prior, also learning stops (`@also=stops`), best epoch by both heads")
+
+# In refit-map/ (and refit-scene/): the network on the route-flow prior
+# trained again on its validation maps for the epochs chosen on them; its
+# gain is over the class prior fitted on the training maps alone, as in
+# every other row (refit-map-val0/ has the baselines on all 12 maps).
+REFIT = ("semapp2-tiny-poisson-ll-refit",
+         "the same network trained again with its validation maps, for the epochs they chose (`@refit`)")
 
 # In cnn-recal-map/ (and cnn-recal-scene/ where it ran): CNN-31 with the new
 # recipe on the route-flow prior, its batch norms recalibrated every epoch.
@@ -155,6 +163,7 @@ def results_table():
         scene = next((r for r in (shrink_scene, ens_scene) if r is not None and m in methods(r)), None)
         if any(r is not None and m in methods(r) for r in (shrink, scene)):
             rows.append("| " + " | ".join([SHRINK[m]] + cell(shrink, m) + cell(scene, m)) + " |")
+    both_protocols_row(rows, "refit", REFIT)
     both_protocols_row(rows, "joint", JOINT)
     # Other networks with the new recipe, run leave-one-map-out on their own.
     mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")

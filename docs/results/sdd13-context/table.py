@@ -11,6 +11,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --against FOLDER OTHER [VARIANT ...]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --blend FOLDER
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --joint FOLDER [OTHER ...]
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --refit FOLDER VAL0_FOLDER
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
@@ -57,6 +58,12 @@ each OTHER folder (the same folds run with other flags, e.g. another
 --select-by; refused unless their class priors agree on every map) beside
 FOLDER's baselines, and the maps each network wins against the baselines
 and against FOLDER's first network, with exact Wilcoxon p.
+With --refit FOLDER VAL0_FOLDER: per map, the networks of FOLDER (as
+trained, and @refit on the validation maps too) beside its baselines
+(fitted on the training maps) and VAL0_FOLDER's (a --val 0 run of the
+same folds: fitted on the training and validation maps, as the refit
+network is), the maps each network wins against each baseline and the
+refit against the network, with exact Wilcoxon p.
 Standard library only.
 """
 import json
@@ -444,8 +451,33 @@ def joint(root, folder, others):
     kl_and_wins(kl, cols, baselines, lambda a, b: b in baselines or b == first)
 
 
+def refit(root, folder, val0):
+    """Per map: FOLDER's networks and baselines beside VAL0_FOLDER's
+    baselines (fitted on the maps the refit network trains on), on the
+    maps where every one of them has a result."""
+    kl = {}
+    for r in load(root / folder)["per_map"]:
+        kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    for r in load(root / val0)["per_map"]:
+        if r["test"] in kl:
+            kl[r["test"]][r["method"] + " (val 0)"] = r["metrics"]["kl"]
+    nets = sorted({m for t in kl for m in kl[t] if m.startswith(NET)}, key=len)
+    baselines = ("class-prior", "log-linear", "class-prior (val 0)", "log-linear (val 0)")
+    cols = [(m, m) for m in nets] + [(b, b) for b in baselines]
+    for t in sorted(kl):
+        if any(m not in kl[t] for m, _ in cols):
+            print(f"{t} left out: not every method has a result there", file=sys.stderr)
+            del kl[t]
+    kl_and_wins(kl, cols, baselines,
+                lambda a, b: b in baselines or (a.endswith("-refit") and b == a[: -len("-refit")]))
+
+
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
+    if "--refit" in sys.argv:
+        rest = sys.argv[sys.argv.index("--refit") + 1:]
+        refit(root, rest[0], rest[1])
+        return
     if "--joint" in sys.argv:
         rest = sys.argv[sys.argv.index("--joint") + 1:]
         joint(root, rest[0], rest[1:])

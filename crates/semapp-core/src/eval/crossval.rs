@@ -241,7 +241,8 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
         };
         if *refit && splits.iter().any(|(_, val)| val.is_empty()) {
             return Err(CrossvalError::Setup(format!(
-                "{}: @refit trains again on the validation maps for the epochs chosen on them;                  this cross-validation has none (--val 0)",
+                "{}: @refit trains again on the validation maps for the epochs chosen on them; \
+                 this cross-validation has none (--val 0)",
                 m.label()
             )));
         }
