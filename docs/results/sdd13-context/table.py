@@ -62,8 +62,9 @@ With --refit FOLDER VAL0_FOLDER: per map, the networks of FOLDER (as
 trained, and @refit on the validation maps too) beside its baselines
 (fitted on the training maps) and VAL0_FOLDER's (a --val 0 run of the
 same folds: fitted on the training and validation maps, as the refit
-network is), the maps each network wins against each baseline and the
-refit against the network, with exact Wilcoxon p.
+network is), the maps each network wins against each baseline, each
+refit against the network it retrains and other refits (seeds,
+ensembles) against seed 0's, with exact Wilcoxon p.
 Standard library only.
 """
 import json
@@ -468,8 +469,15 @@ def refit(root, folder, val0):
         if any(m not in kl[t] for m, _ in cols):
             print(f"{t} left out: not every method has a result there", file=sys.stderr)
             del kl[t]
-    kl_and_wins(kl, cols, baselines,
-                lambda a, b: b in baselines or (a.endswith("-refit") and b == a[: -len("-refit")]))
+    refit0 = NET + "-refit"
+
+    def compared(a, b):
+        # A refit against the network it retrains, and any other refit
+        # (another seed, an ensemble) against seed 0's.
+        return (b in baselines or (a.endswith("-refit") and b == a[: -len("-refit")])
+                or (a.endswith("-refit") and a != refit0 and b == refit0))
+
+    kl_and_wins(kl, cols, baselines, compared)
 
 
 def main():
