@@ -723,6 +723,18 @@ fn methods_name_their_objective() {
 /// An ensemble trains its members beside the single network (member 0 is
 /// the single network's run) and predicts the mean of their distributions;
 /// its members, scored on their own, reuse those runs without training.
+/// The training runs in a fold's directory, by name.
+fn run_dirs(fold: &std::path::Path) -> Vec<String> {
+    let mut runs: Vec<String> = std::fs::read_dir(fold)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    runs.sort();
+    runs
+}
+
 #[test]
 fn an_ensemble_averages_its_members_and_shares_their_runs() {
     let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
@@ -745,16 +757,8 @@ fn an_ensemble_averages_its_members_and_shares_their_runs() {
     let out = tmp.path().join("ens");
     let report = run_crossval(&cfg, &scenes, &out, Device::flex(), &Quiet).unwrap();
     let fold = out.join("folds/a");
-    let runs: Vec<String> = std::fs::read_dir(&fold)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.path().is_dir())
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
-    let mut runs = runs;
-    runs.sort();
     assert_eq!(
-        runs,
+        run_dirs(&fold),
         ["semapp2-tiny-poisson-ll", "semapp2-tiny-poisson-ll-seed1"]
     );
     let read = |label: &str| read_prediction(&out, "a", label).unwrap();
@@ -1175,15 +1179,8 @@ fn a_refit_network_trains_again_on_its_validation_maps_for_the_chosen_epochs() {
     assert!((got.sum() - 1.0).abs() < 1e-4);
 
     let fold = one.join("folds/a");
-    let mut runs: Vec<String> = std::fs::read_dir(&fold)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.path().is_dir())
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
-    runs.sort();
     assert_eq!(
-        runs,
+        run_dirs(&fold),
         ["semapp2-tiny-poisson-ll", "semapp2-tiny-poisson-ll-refit"]
     );
     let read = |dir: &str, file: &str| -> serde_json::Value {

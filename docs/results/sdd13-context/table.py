@@ -116,10 +116,16 @@ SEED_COLUMNS = [
 ]
 
 
-def seeds(report):
+def kl_by_test(report):
+    """test map -> method -> KL(P||Q) of a report's per-map results."""
     kl = {}
     for r in report["per_map"]:
         kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    return kl
+
+
+def seeds(report):
+    kl = kl_by_test(report)
     cols = [(m, name) for m, name in SEED_COLUMNS if any(m in v for v in kl.values())]
     print("| map | " + " | ".join(name for _, name in cols) + " | seed spread (std) |")
     print("| --- |" + " --- |" * (len(cols) + 1))
@@ -352,10 +358,7 @@ def against(root, folder, other, only=()):
     of FOLDER beside the same method of OTHER, and FOLDER's wins over
     OTHER's with exact Wilcoxon p."""
     reps = [load(root / folder), load(root / other)]
-    kl = [{}, {}]
-    for side, rep in enumerate(reps):
-        for r in rep["per_map"]:
-            kl[side].setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    kl = [kl_by_test(rep) for rep in reps]
     name = lambda m: m[len(NET):].lstrip("-") or "network" if m.startswith(NET) else m
     methods = [s["method"] for s in reps[0]["summary"]]
     methods = [m for m in methods if not m.startswith(NET) or not only or name(m) in only]
@@ -383,9 +386,7 @@ def blends(root, folder):
     each network's and blend's wins over the baselines, and each blend's
     over every other method."""
     rep = load(root / folder)
-    kl = {}
-    for r in rep["per_map"]:
-        kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    kl = kl_by_test(rep)
     maps = sorted(kl)
     cols = [s["method"] for s in rep["summary"] if s["method"] != "uniform"]
     cols = [m for m in cols if all(m in kl[t] for t in maps)]
@@ -427,9 +428,7 @@ def joint(root, folder, others):
     kl, cols = {}, []
     for i, f in enumerate([folder] + others):
         rep = load(root / f)
-        here = {}
-        for r in rep["per_map"]:
-            here.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+        here = kl_by_test(rep)
         if i == 0:
             kl = here
             nets = [s["method"] for s in rep["summary"]
@@ -456,13 +455,13 @@ def refit(root, folder, val0):
     """Per map: FOLDER's networks and baselines beside VAL0_FOLDER's
     baselines (fitted on the maps the refit network trains on), on the
     maps where every one of them has a result."""
-    kl = {}
-    for r in load(root / folder)["per_map"]:
-        kl.setdefault(r["test"], {})[r["method"]] = r["metrics"]["kl"]
+    rep = load(root / folder)
+    kl = kl_by_test(rep)
     for r in load(root / val0)["per_map"]:
         if r["test"] in kl:
             kl[r["test"]][r["method"] + " (val 0)"] = r["metrics"]["kl"]
-    nets = sorted({m for t in kl for m in kl[t] if m.startswith(NET)}, key=len)
+    # In the order the cross-validation lists them.
+    nets = [s["method"] for s in rep["summary"] if s["method"].startswith(NET)]
     baselines = ("class-prior", "log-linear", "class-prior (val 0)", "log-linear (val 0)")
     cols = [(m, m) for m in nets] + [(b, b) for b in baselines]
     for t in sorted(kl):
