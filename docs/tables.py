@@ -51,6 +51,8 @@ JOINT = ("semapp2-tiny-poisson-ll-also-stops",
 # every other row (refit-map-val0/ has the baselines on all 12 maps).
 REFIT = ("semapp2-tiny-poisson-ll-refit",
          "the same network trained again with its validation maps, for the epochs they chose (`@refit`)")
+ENS_REFIT = ("semapp2-tiny-poisson-ll-ens3-refit",
+             "the same with 3 seeds, their distributions averaged (`@ens3@refit`)")
 
 # In cnn-recal-map/ (and cnn-recal-scene/ where it ran): CNN-31 with the new
 # recipe on the route-flow prior, its batch norms recalibrated every epoch.
@@ -164,6 +166,7 @@ def results_table():
         if any(r is not None and m in methods(r) for r in (shrink, scene)):
             rows.append("| " + " | ".join([SHRINK[m]] + cell(shrink, m) + cell(scene, m)) + " |")
     both_protocols_row(rows, "refit", REFIT)
+    both_protocols_row(rows, "refit", ENS_REFIT)
     both_protocols_row(rows, "joint", JOINT)
     # Other networks with the new recipe, run leave-one-map-out on their own.
     mae, mae_scene = load(CONTEXT / "mae-map/report.json"), load(CONTEXT / "mae-scene/report.json")

@@ -11,7 +11,7 @@
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --against FOLDER OTHER [VARIANT ...]
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --blend FOLDER
     python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --joint FOLDER [OTHER ...]
-    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --refit FOLDER VAL0_FOLDER
+    python3 docs/results/sdd13-context/table.py docs/results/sdd13-context --refit FOLDER VAL0_FOLDER [METHOD ...]
 
 For each method: mean KL(P||Q) and information gain over the class prior
 (KL(class prior) - KL(method), nats) under leave-one-map-out and
@@ -64,7 +64,9 @@ trained, and @refit on the validation maps too) beside its baselines
 same folds: fitted on the training and validation maps, as the refit
 network is), the maps each network wins against each baseline, each
 refit against the network it retrains and other refits (seeds,
-ensembles) against seed 0's, with exact Wilcoxon p.
+ensembles) against seed 0's, with exact Wilcoxon p, and the mean without
+gates0 (never a test map in the paper); METHODs, if given, are the
+networks shown.
 Standard library only.
 """
 import json
@@ -395,10 +397,12 @@ def blends(root, folder):
                 lambda a, b: a.startswith("blend-") or b in baselines)
 
 
-def kl_and_wins(kl, cols, baselines, compared):
+def kl_and_wins(kl, cols, baselines, compared, paper_mean=False):
     """Per map the KL of every column (key, name) of `kl` (test -> key ->
     KL) and their mean, then for each column but the baselines the maps it
-    wins against each column b with `compared(a, b)`, with exact Wilcoxon p."""
+    wins against each column b with `compared(a, b)`, with exact Wilcoxon p.
+    With `paper_mean`, also the mean without gates0, which the paper
+    never tested on."""
     maps = sorted(kl)
     print("| map | %s |" % " | ".join(name for _, name in cols))
     print("| --- |" + " --- |" * len(cols))
@@ -407,6 +411,10 @@ def kl_and_wins(kl, cols, baselines, compared):
                                " | ".join("%.3f" % kl[t][m] for m, _ in cols)))
     mean = lambda xs: sum(xs) / len(xs)
     print("| mean | %s |" % " | ".join("%.3f" % mean([kl[t][m] for t in maps]) for m, _ in cols))
+    paper = [t for t in maps if t != "stanford_gates0"]
+    if paper_mean and len(paper) < len(maps):
+        print("| mean without gates0 (never a test map in the paper) | %s |"
+              % " | ".join("%.3f" % mean([kl[t][m] for t in paper]) for m, _ in cols))
     for a, name in cols:
         if a in baselines:
             continue
@@ -451,17 +459,18 @@ def joint(root, folder, others):
     kl_and_wins(kl, cols, baselines, lambda a, b: b in baselines or b == first)
 
 
-def refit(root, folder, val0):
-    """Per map: FOLDER's networks and baselines beside VAL0_FOLDER's
-    baselines (fitted on the maps the refit network trains on), on the
-    maps where every one of them has a result."""
+def refit(root, folder, val0, only=()):
+    """Per map: FOLDER's networks (those named in `only`, if any) and
+    baselines beside VAL0_FOLDER's baselines (fitted on the maps the refit
+    network trains on), on the maps where every one of them has a result."""
     rep = load(root / folder)
     kl = kl_by_test(rep)
     for r in load(root / val0)["per_map"]:
         if r["test"] in kl:
             kl[r["test"]][r["method"] + " (val 0)"] = r["metrics"]["kl"]
     # In the order the cross-validation lists them.
-    nets = [s["method"] for s in rep["summary"] if s["method"].startswith(NET)]
+    nets = [s["method"] for s in rep["summary"] if s["method"].startswith(NET)
+            and (not only or s["method"] in only)]
     baselines = ("class-prior", "log-linear", "class-prior (val 0)", "log-linear (val 0)")
     cols = [(m, m) for m in nets] + [(b, b) for b in baselines]
     for t in sorted(kl):
@@ -476,14 +485,14 @@ def refit(root, folder, val0):
         return (b in baselines or (a.endswith("-refit") and b == a[: -len("-refit")])
                 or (a.endswith("-refit") and a != refit0 and b == refit0))
 
-    kl_and_wins(kl, cols, baselines, compared)
+    kl_and_wins(kl, cols, baselines, compared, paper_mean=True)
 
 
 def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else ".")
     if "--refit" in sys.argv:
         rest = sys.argv[sys.argv.index("--refit") + 1:]
-        refit(root, rest[0], rest[1])
+        refit(root, rest[0], rest[1], rest[2:])
         return
     if "--joint" in sys.argv:
         rest = sys.argv[sys.argv.index("--joint") + 1:]
