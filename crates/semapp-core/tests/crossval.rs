@@ -720,9 +720,6 @@ fn methods_name_their_objective() {
     }
 }
 
-/// An ensemble trains its members beside the single network (member 0 is
-/// the single network's run) and predicts the mean of their distributions;
-/// its members, scored on their own, reuse those runs without training.
 /// The training runs in a fold's directory, by name.
 fn run_dirs(fold: &std::path::Path) -> Vec<String> {
     let mut runs: Vec<String> = std::fs::read_dir(fold)
@@ -735,6 +732,9 @@ fn run_dirs(fold: &std::path::Path) -> Vec<String> {
     runs
 }
 
+/// An ensemble trains its members beside the single network (member 0 is
+/// the single network's run) and predicts the mean of their distributions;
+/// its members, scored on their own, reuse those runs without training.
 #[test]
 fn an_ensemble_averages_its_members_and_shares_their_runs() {
     let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
