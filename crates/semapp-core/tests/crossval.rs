@@ -66,6 +66,7 @@ fn config() -> CrossvalConfig {
         loglinear: LogLinearConfig::default(),
         selection: Selection::ValKl,
         cnn_dropout: None,
+        vit_dropout: None,
     }
 }
 
@@ -168,28 +169,44 @@ fn a_family_without_results_may_get_its_own_recipe() {
     assert!(run_crossval(&with_cnn, &scenes, tmp.path(), Device::flex(), &Quiet).is_err());
 }
 
+/// Each network family trains with the dropout its flag asks for, and runs
+/// trained with one dropout are not mixed with another's (the preset's
+/// here: the CNN's 0.349, the ViT's none), as runs of another recipe are not.
 #[test]
-fn the_cnn_trains_with_the_dropout_asked_for() {
+fn networks_train_with_the_dropout_asked_for() {
     let _serial = RNG_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let scenes = vec![stripes("a", 0), stripes("b", 3), stripes("c", 6)];
-    let tmp = tempfile::tempdir().unwrap();
-    let mut cfg = config();
-    cfg.folds = vec!["a".into()];
-    cfg.methods = vec![Method::parse("semapp", 0.0).unwrap()];
-    cfg.cnn_recipe.epochs = 1;
-    cfg.cnn_dropout = Some(0.0);
-    run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
-    let run: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(tmp.path().join("folds/a/semapp-cnn31/config.json")).unwrap(),
-    )
-    .unwrap();
-    assert_eq!(run["model"]["arch"]["dropout"], 0.0, "{run}");
-    // Runs trained with one dropout are not mixed with another's (the
-    // preset's 0.349 here), as runs of another recipe are not.
-    cfg.cnn_dropout = None;
-    let err = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap_err();
-    assert!(err.to_string().contains("CNN dropout 0"), "{err}");
-    assert!(err.to_string().contains("0.349"), "{err}");
+    for (method, run, asked, message) in [
+        ("semapp", "semapp-cnn31", 0.0, ["CNN dropout 0", "0.349"]),
+        (
+            "semapp2",
+            "semapp2-tiny",
+            0.25,
+            ["ViT dropout 0.25", "--vit-dropout"],
+        ),
+    ] {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = config();
+        cfg.folds = vec!["a".into()];
+        cfg.methods = vec![Method::parse(method, 0.0).unwrap()];
+        cfg.cnn_recipe.epochs = 1;
+        cfg.vit_recipe.epochs = 1;
+        let set = |cfg: &mut CrossvalConfig, p: Option<f64>| match method {
+            "semapp" => cfg.cnn_dropout = p,
+            _ => cfg.vit_dropout = p,
+        };
+        set(&mut cfg, Some(asked));
+        run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap();
+        let path = tmp.path().join(format!("folds/a/{run}/config.json"));
+        let config: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        assert_eq!(config["model"]["arch"]["dropout"], asked, "{config}");
+        set(&mut cfg, None);
+        let err = run_crossval(&cfg, &scenes, tmp.path(), Device::flex(), &Quiet).unwrap_err();
+        for m in message {
+            assert!(err.to_string().contains(m), "{method}: {err}");
+        }
+    }
 }
 
 /// Pavement is walked at 1.4 m/s everywhere, terrain at 0.7 m/s on a

@@ -429,6 +429,7 @@ fn crossval_setup(
         // Only the Poisson-objective networks choose (`CrossvalConfig::selection`).
         selection: f.selection(semapp_core::objective::Objective::Poisson { prior: None }),
         cnn_dropout: f.cnn_dropout,
+        vit_dropout: f.vit_dropout,
         loglinear: loglinear_config(a)?,
     };
     Ok((cfg, scenes, device))

@@ -110,6 +110,11 @@ pub struct TrainingFlags {
     /// which see other statistics when it is switched off to predict; 0 removes that gap.
     #[arg(long, value_parser = probability)]
     pub cnn_dropout: Option<f64>,
+    /// Dropout probability of the ViTs (semapp2, mae-semapp2) while training, on the attention
+    /// heads before their projection and on the MLP's hidden units in every block (default 0:
+    /// none, as the paper and MAE). Switched off to validate and predict.
+    #[arg(long, value_parser = probability)]
+    pub vit_dropout: Option<f64>,
     /// After every epoch of the CNN, recompute its batch norms' statistics on this many
     /// batches of training windows with dropout off, as it predicts, instead of keeping the
     /// running averages of training, which saw dropout (e.g. 16; 0, the default: off).
@@ -574,10 +579,14 @@ pub fn train(args: TrainArgs) -> Result<()> {
         args.flags.patch,
         args.flags.mask_ratio,
     )?;
-    let spec = match args.flags.cnn_dropout {
-        Some(p) if kind == ModelKind::Semapp => spec.with_dropout(p)?,
-        Some(_) => bail!("--cnn-dropout sets the CNN's dropout; {kind} has none"),
-        None => spec,
+    let spec = match (args.flags.cnn_dropout, args.flags.vit_dropout) {
+        (Some(p), _) if kind == ModelKind::Semapp => spec.with_dropout(p)?,
+        (Some(_), _) => bail!("--cnn-dropout sets the CNN's dropout; use --vit-dropout for {kind}"),
+        (_, Some(_)) if kind == ModelKind::Semapp => {
+            bail!("--vit-dropout sets the ViTs' dropout; use --cnn-dropout for semapp")
+        }
+        (_, Some(p)) => spec.with_dropout(p)?,
+        (None, None) => spec,
     };
     let recipe = args.flags.recipe(kind);
     let poisson = matches!(objective, Objective::Poisson { .. });

@@ -495,6 +495,9 @@ pub struct CrossvalConfig {
     /// The CNN's dropout probability instead of its preset's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cnn_dropout: Option<f64>,
+    /// The ViTs' dropout probability instead of their presets' (none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vit_dropout: Option<f64>,
 }
 
 /// Serializable ground distance.

@@ -346,6 +346,7 @@ fn prepare(cfg: &CrossvalConfig, scenes: &[Scene], out: &Path) -> Result<()> {
             vit_recipe: cfg.vit_recipe.clone(),
             cnn_recipe: cfg.cnn_recipe.clone(),
             cnn_dropout: cfg.cnn_dropout,
+            vit_dropout: cfg.vit_dropout,
             selection,
             ..old
         };
@@ -517,9 +518,13 @@ fn run_fold_at(
                     cfg.patch,
                     *mask_ratio,
                 )?;
-                let spec = match cfg.cnn_dropout {
-                    Some(p) if *kind == ModelKind::Semapp => spec.with_dropout(p)?,
-                    _ => spec,
+                let dropout = match kind {
+                    ModelKind::Semapp => cfg.cnn_dropout,
+                    ModelKind::Semapp2 | ModelKind::MaeSemapp2 => cfg.vit_dropout,
+                };
+                let spec = match dropout {
+                    Some(p) => spec.with_dropout(p)?,
+                    None => spec,
                 };
                 let windows = scene_windows(test, cfg.crop_size, cfg.stride)?;
                 // @shrink and @mix choose on the fold's validation maps, as
@@ -744,6 +749,7 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
             ),
             _ => None,
         };
+        let vit_dropout = cfg.vit_dropout.unwrap_or(0.0);
         let (recipe, family) = if *kind == ModelKind::Semapp {
             (&cfg.cnn_recipe, "CNN")
         } else {
@@ -779,6 +785,16 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
                     return Err(CrossvalError::Setup(format!(
                         "{} was trained with CNN dropout {} (this command: {want}); \
                          use the same --cnn-dropout or another --out",
+                        path.display(),
+                        c.dropout
+                    )));
+                }
+            }
+            if let Arch::Vit(c) = &run.model.arch {
+                if c.dropout != vit_dropout {
+                    return Err(CrossvalError::Setup(format!(
+                        "{} was trained with ViT dropout {} (this command: {vit_dropout}); \
+                         use the same --vit-dropout or another --out",
                         path.display(),
                         c.dropout
                     )));

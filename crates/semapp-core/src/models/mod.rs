@@ -203,8 +203,9 @@ impl ModelSpec {
         })
     }
 
-    /// The same CNN with dropout probability `p` in its dense blocks and
-    /// transitions instead of its preset's (the ViTs have no dropout).
+    /// The same network with dropout probability `p` while training instead
+    /// of its preset's: in the CNN's dense blocks and transitions, in every
+    /// block of a ViT (whose presets have none).
     pub fn with_dropout(mut self, p: f64) -> Result<Self, ModelsError> {
         if !(0.0..1.0).contains(&p) {
             return Err(ModelsError::Config(format!(
@@ -213,12 +214,7 @@ impl ModelSpec {
         }
         match &mut self.arch {
             Arch::DenseNet(c) => c.dropout = p,
-            Arch::Vit(_) => {
-                return Err(ModelsError::Config(format!(
-                    "{} has no dropout to set (the CNN, semapp, has)",
-                    self.kind
-                )));
-            }
+            Arch::Vit(c) => c.dropout = p,
         }
         Ok(self)
     }

@@ -284,29 +284,30 @@ fn warmup_then_cosine() {
     );
 }
 
+/// A network of `kind` for 3-channel 16-cell crops, patch 4, occupancy only.
+fn small_spec(kind: ModelKind, preset: &str) -> ModelSpec {
+    ModelSpec::new(
+        kind,
+        preset,
+        3,
+        vec![crate::dataset::Target::Occupancy],
+        16,
+        4,
+        0.0,
+    )
+    .unwrap()
+}
+
 #[test]
 fn cnn_dropout_is_set_and_checked() {
     let _g = lock();
-    let spec = |kind, preset| {
-        ModelSpec::new(
-            kind,
-            preset,
-            3,
-            vec![crate::dataset::Target::Occupancy],
-            16,
-            4,
-            0.0,
-        )
-        .unwrap()
-    };
-    let cnn = spec(ModelKind::Semapp, "cnn31");
+    let cnn = small_spec(ModelKind::Semapp, "cnn31");
     let Arch::DenseNet(c) = &cnn.arch else {
         panic!("cnn31 is a DenseNet")
     };
     assert_eq!(c.dropout, 0.349);
     assert!(cnn.clone().with_dropout(1.0).is_err());
     assert!(cnn.clone().with_dropout(-0.1).is_err());
-    assert!(spec(ModelKind::Semapp2, "tiny").with_dropout(0.0).is_err());
     // Training-mode forwards draw dropout masks: two differ with dropout,
     // and are the same computation without it.
     let d = device().autodiff();
@@ -332,6 +333,50 @@ fn cnn_dropout_is_set_and_checked() {
             "dropout {p}: max difference {max_diff}"
         );
     }
+}
+
+/// A ViT's dropout draws masks while training only: two training-mode
+/// forwards differ, the same network predicting (`valid()`, no autodiff)
+/// gives the output of the network without dropout, and a checkpoint of one
+/// loads into the other (the dropout holds no tensor).
+#[test]
+fn vit_dropout_is_training_only() {
+    let _g = lock();
+    let base = small_spec(ModelKind::Semapp2, "tiny");
+    assert!(base.clone().with_dropout(1.0).is_err());
+    let with = base.clone().with_dropout(0.3).unwrap();
+    let Arch::Vit(c) = &with.arch else {
+        panic!("semapp2 is a ViT")
+    };
+    assert_eq!(c.dropout, 0.3);
+    let d = device().autodiff();
+    d.seed(5);
+    let x = Tensor::<4>::random([2, 3, 16, 16], Distribution::Uniform(0.0, 1.0), &d);
+    let net = with.init(&d).unwrap();
+    let max_diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(u, v)| (u - v).abs())
+            .fold(0.0, f32::max)
+    };
+    let a = to_vec(net.forward(x.clone(), None));
+    let b = to_vec(net.forward(x.clone(), None));
+    assert!(
+        max_diff(&a, &b) > 0.0,
+        "training forwards drew the same masks"
+    );
+
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("vit.bpk");
+    net.save(&path).unwrap();
+    let plain = Network::load(&base, &path, &device()).unwrap();
+    let again = Network::load(&with, &path, &device()).unwrap();
+    let xv = Tensor::<4>::from_data(x.to_data(), &device());
+    let p = to_vec(plain.forward(xv.clone(), None));
+    let q = to_vec(again.forward(xv.clone(), None));
+    assert_eq!(p, q, "predicting, dropout must be off");
+    let r = to_vec(net.valid().forward(xv, None));
+    assert_eq!(p, r, "the trained network predicts as its checkpoint");
 }
 
 #[test]

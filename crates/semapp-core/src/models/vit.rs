@@ -7,11 +7,13 @@
 //! `patch * patch * out_channels` values per patch, unpatchify, sigmoid.
 //! With a mask ratio above 0 (MAE-semapp2), training hides a random subset
 //! of patches from the encoder (argsort-of-noise shuffling) and the decoder
-//! fills them with a learned mask token.
+//! fills them with a learned mask token. An optional dropout (0 in every
+//! preset, as MAE's) regularises training: on the attention's merged heads
+//! before their projection and on the MLP's hidden units before `fc2`.
 
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Distribution, Int};
@@ -44,6 +46,14 @@ pub struct VitConfig {
     pub decoder_depth: usize,
     pub decoder_heads: usize,
     pub mlp_ratio: f64,
+    /// Dropout probability in every block while training (0: none, the
+    /// presets'; absent from configurations written before it existed).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub dropout: f64,
+}
+
+fn is_zero(p: &f64) -> bool {
+    *p == 0.0
 }
 
 /// Named sizes. `Large8` is the authors' code (decoder depth 8), `Large1` the
@@ -119,6 +129,7 @@ impl VitConfig {
             decoder_depth,
             decoder_heads,
             mlp_ratio,
+            dropout: 0.0,
         }
     }
 
@@ -148,6 +159,9 @@ impl VitConfig {
         }
         if !self.embed_dim.is_multiple_of(4) || !self.decoder_dim.is_multiple_of(4) {
             return bad("2-D sin-cos embeddings need widths divisible by 4".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout {} must be in [0, 1)", self.dropout));
         }
         if self.in_channels == 0 || self.out_channels == 0 {
             return bad("a model needs at least one input and one output channel".into());
@@ -201,6 +215,7 @@ impl VitConfig {
             patch: self.patch,
             grid,
             out_channels: self.out_channels,
+            dropout: self.dropout,
         })
     }
 }
@@ -255,12 +270,22 @@ impl SelfAttention {
     /// as q, k and v of each head (MAE's `reshape(B, N, 3, heads, D /
     /// heads)`; the attention op reads the heads in place and returns them
     /// merged), then `proj` with its bias added in the residual pass.
-    fn forward_residual(&self, x: Tensor<3>, x_norm: Tensor<3>) -> Tensor<3> {
+    fn forward_residual(&self, x: Tensor<3>, x_norm: Tensor<3>, dropout: f64) -> Tensor<3> {
         let [b, n, d] = x_norm.dims();
         let qkv = apply_linear(&self.qkv, x_norm).reshape([b, n, 3, self.heads, d / self.heads]);
         let heads = attention(qkv).reshape([b, n, d]);
-        with_bias_in_residual(&self.proj, x, heads)
+        with_bias_in_residual(&self.proj, x, drop(heads, dropout))
     }
+}
+
+/// Dropout with probability `p` while training: burn's, which passes the
+/// input through on a device without autodiff (validation, prediction).
+/// Built per call so that the module, and its checkpoints, stay as they were.
+fn drop(x: Tensor<3>, p: f64) -> Tensor<3> {
+    if p == 0.0 {
+        return x;
+    }
+    DropoutConfig::new(p).init().forward(x)
 }
 
 /// `x + linear(h)`, the layer's bias added in the residual pass instead of
@@ -295,9 +320,9 @@ impl Block {
         }
     }
 
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+    fn forward(&self, x: Tensor<3>, dropout: f64) -> Tensor<3> {
         let x_norm = layer_norm(&self.norm1, x.clone(), LN_EPS);
-        let x = self.attn.forward_residual(x, x_norm);
+        let x = self.attn.forward_residual(x, x_norm, dropout);
         // fc1's bias goes into the GELU pass, fc2's into the residual pass.
         let hidden = linear_layer(
             layer_norm(&self.norm2, x.clone(), LN_EPS),
@@ -305,7 +330,7 @@ impl Block {
             None,
         );
         let h = gelu(hidden, self.fc1.bias.as_ref().map(|b| b.val()));
-        with_bias_in_residual(&self.fc2, x, h)
+        with_bias_in_residual(&self.fc2, x, drop(h, dropout))
     }
 }
 
@@ -327,6 +352,8 @@ pub struct Vit {
     patch: usize,
     grid: usize,
     out_channels: usize,
+    /// A constant of the module (no tensor): checkpoints are unchanged.
+    dropout: f64,
 }
 
 /// Which patches the encoder sees, for one batch.
@@ -422,7 +449,7 @@ impl Vit {
         let cls = self.cls_token.val() + pos.narrow(1, 0, 1);
         let mut x = Tensor::cat(vec![cls.expand([b, 1, d]), x], 1);
         for blk in &self.blocks {
-            x = blk.forward(x);
+            x = blk.forward(x, self.dropout);
         }
         layer_norm(&self.norm, x, LN_EPS)
     }
@@ -451,7 +478,7 @@ impl Vit {
         };
         let mut x = x + self.decoder_pos_embed.clone();
         for blk in &self.decoder_blocks {
-            x = blk.forward(x);
+            x = blk.forward(x, self.dropout);
         }
         let x = apply_linear(
             &self.decoder_pred,
