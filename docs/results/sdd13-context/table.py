@@ -468,16 +468,18 @@ def refit(root, folder, val0, only=()):
     for r in load(root / val0)["per_map"]:
         if r["test"] in kl:
             kl[r["test"]][r["method"] + " (val 0)"] = r["metrics"]["kl"]
-    # In the order the cross-validation lists them.
-    nets = [s["method"] for s in rep["summary"] if s["method"].startswith(NET)
-            and (not only or s["method"] in only)]
     baselines = ("class-prior", "log-linear", "class-prior (val 0)", "log-linear (val 0)")
+    # In the order the cross-validation lists them (any network: semapp2,
+    # MAE-semapp2, ...).
+    nets = [s["method"] for s in rep["summary"] if s["method"] not in baselines + ("uniform",)
+            and (not only or s["method"] in only)]
     cols = [(m, m) for m in nets] + [(b, b) for b in baselines]
     for t in sorted(kl):
         if any(m not in kl[t] for m, _ in cols):
             print(f"{t} left out: not every method has a result there", file=sys.stderr)
             del kl[t]
-    refit0 = NET + "-refit"
+    # Seed 0's refit: the first network's name with "-refit".
+    refit0 = (nets[0] if nets else NET) + "-refit"
 
     def compared(a, b):
         # A refit against the network it retrains, and any other refit
