@@ -742,18 +742,15 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
             continue;
         };
         let selection = selection_of(cfg, *objective);
-        let dropout = match DenseNetPreset::parse(preset) {
-            Some(p) if *kind == ModelKind::Semapp => Some(
-                cfg.cnn_dropout
-                    .unwrap_or(DenseNetConfig::preset(p, 1, 1).dropout),
-            ),
-            _ => None,
-        };
-        let vit_dropout = cfg.vit_dropout.unwrap_or(0.0);
-        let (recipe, family) = if *kind == ModelKind::Semapp {
-            (&cfg.cnn_recipe, "CNN")
+        // The dropout each family's runs must have: the flag's, else the
+        // preset's (the ViTs' presets have none).
+        let (recipe, family, flag, dropout) = if *kind == ModelKind::Semapp {
+            let preset = DenseNetPreset::parse(preset).map(|p| DenseNetConfig::preset(p, 1, 1));
+            let dropout = preset.map(|c| cfg.cnn_dropout.unwrap_or(c.dropout));
+            (&cfg.cnn_recipe, "CNN", "--cnn-dropout", dropout)
         } else {
-            (&cfg.vit_recipe, "ViT")
+            let dropout = Some(cfg.vit_dropout.unwrap_or(0.0));
+            (&cfg.vit_recipe, "ViT", "--vit-dropout", dropout)
         };
         for (d, k) in folds
             .iter()
@@ -780,25 +777,16 @@ fn check_recipes(cfg: &CrossvalConfig, out: &Path) -> Result<()> {
                     selection
                 )));
             }
-            if let (Some(want), Arch::DenseNet(c)) = (dropout, &run.model.arch) {
-                if c.dropout != want {
-                    return Err(CrossvalError::Setup(format!(
-                        "{} was trained with CNN dropout {} (this command: {want}); \
-                         use the same --cnn-dropout or another --out",
-                        path.display(),
-                        c.dropout
-                    )));
-                }
-            }
-            if let Arch::Vit(c) = &run.model.arch {
-                if c.dropout != vit_dropout {
-                    return Err(CrossvalError::Setup(format!(
-                        "{} was trained with ViT dropout {} (this command: {vit_dropout}); \
-                         use the same --vit-dropout or another --out",
-                        path.display(),
-                        c.dropout
-                    )));
-                }
+            let trained = match &run.model.arch {
+                Arch::DenseNet(c) => c.dropout,
+                Arch::Vit(c) => c.dropout,
+            };
+            if let Some(want) = dropout.filter(|&want| want != trained) {
+                return Err(CrossvalError::Setup(format!(
+                    "{} was trained with {family} dropout {trained} (this command: {want}); \
+                     use the same {flag} or another --out",
+                    path.display()
+                )));
             }
         }
     }
